@@ -1,0 +1,1 @@
+"""Render-free batched driving simulator: scenes (model, WOMD loader, procedural generator), vectorized simulation, metrics, camera renderer and MPC controller."""

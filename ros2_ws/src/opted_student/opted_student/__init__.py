@@ -1,0 +1,1 @@
+"""Camera-based driving students and their behaviour-cloning pre-training."""

@@ -1,0 +1,1 @@
+"""Privileged driving teacher: attention policy, PPO training and the Lambda labelling function."""

@@ -1,0 +1,72 @@
+"""Teacher node: answers LabelState service calls with a labeller's plan at the student's state.
+
+Service `~/label_state` (opted_interfaces/srv/LabelState). The node only converts messages and
+validates; the labelling itself is the pure core in `opted_teacher.labeller`.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import rclpy
+from opted_interfaces.msg import ActionDistribution, Waypoint
+from opted_interfaces.srv import LabelState
+from rclpy.node import Node
+
+from opted_sim.ros.params import declare_config
+from opted_teacher.labeller import ConstantAccelerationLabeller, Labeller, LabelRequestError
+
+BASE_LINK = 'base_link'
+
+
+def _state_error(state) -> str:
+    ego = state.ego
+    for name in ('x', 'y', 'yaw', 'speed', 'acceleration', 'steering_angle'):
+        if not math.isfinite(getattr(ego, name)):
+            return f'state.ego.{name}: not finite ({getattr(ego, name)})'
+    return ''
+
+
+class LabelServer(Node):
+    def __init__(self, labeller: Labeller | None = None, **kwargs):
+        super().__init__('teacher', **kwargs)
+        self.labeller = labeller or declare_config(self, ConstantAccelerationLabeller)
+        self.create_service(LabelState, '~/label_state', self._on_label)
+        self.get_logger().info(
+            f'labelling with {type(self.labeller).__name__} on {self.resolve_service_name("~/label_state")}')
+
+    def _on_label(self, request: LabelState.Request, response: LabelState.Response):
+        response.plan.header.stamp = request.state.header.stamp
+        response.plan.header.frame_id = BASE_LINK
+        error = _state_error(request.state)
+        if error:
+            response.status, response.message = LabelState.Response.STATUS_INVALID_REQUEST, error
+            return response
+        ego = request.state.ego
+        times = np.asarray(request.waypoint_times, dtype=np.float64)[None, :]
+        try:
+            batch = self.labeller.label(np.array([ego.speed]), np.array([ego.acceleration]), times)
+        except LabelRequestError as exc:
+            response.status, response.message = LabelState.Response.STATUS_INVALID_REQUEST, str(exc)
+            return response
+        response.plan.waypoints = [
+            Waypoint(t=float(t), x=float(x), y=float(y))
+            for t, (x, y) in zip(times[0], batch.waypoints[0])]
+        mean, std = batch.action_mean[0], batch.action_std[0]
+        response.action = ActionDistribution(
+            acceleration_mean=float(mean[0]), steering_mean=float(mean[1]),
+            acceleration_std=float(std[0]), steering_std=float(std[1]))
+        response.status = LabelState.Response.STATUS_OK
+        return response
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = LabelServer()
+    try:
+        rclpy.spin(node)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()

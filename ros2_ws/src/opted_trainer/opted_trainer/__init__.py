@@ -1,0 +1,1 @@
+"""OPTED closed-loop fine-tuning: FIFO buffer, losses, baselines, experiments, bag capture and replay, and the graph launcher."""

@@ -1,0 +1,24 @@
+from setuptools import find_packages, setup
+
+package_name = 'opted_trainer'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='OPTED-ROS developers',
+    maintainer_email='opted-ros@example.com',
+    description='OPTED closed-loop fine-tuning: FIFO buffer, losses, baselines, experiments, bag capture and replay, and the graph launcher.',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'smoke_graph = opted_trainer.ros.smoke_graph:main',
+        ],
+    },
+)

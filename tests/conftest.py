@@ -1,0 +1,21 @@
+import os
+import random
+
+import pytest
+
+
+def pytest_configure(config):
+    # Keep this run's DDS traffic away from other runs and other machines: a random domain,
+    # localhost-only discovery. Must be set before any rclpy.init().
+    os.environ['ROS_DOMAIN_ID'] = str(random.Random(os.getpid()).randint(1, 100))
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+
+
+@pytest.fixture
+def ros_context():
+    """An initialised rclpy context for one test, shut down afterwards."""
+    import rclpy
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    yield context
+    context.try_shutdown()

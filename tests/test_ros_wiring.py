@@ -1,0 +1,123 @@
+"""ROS wiring: real nodes exchange the project's custom messages and call its custom service."""
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.ros
+
+ROOT = Path(__file__).resolve().parents[1]
+TIMES = [0.5 * (k + 1) for k in range(8)]
+
+
+def _spin_until(executor, predicate, timeout_s=10.0):
+    deadline = time.monotonic() + timeout_s
+    while not predicate() and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.02)
+    return predicate()
+
+
+def _scene_state(speed=12.0, acceleration=0.0):
+    from opted_interfaces.msg import AgentState, SceneState
+    msg = SceneState(scene_id='wiring#0', step=11)
+    msg.header.frame_id = 'map'
+    msg.header.stamp.sec = 1
+    msg.header.stamp.nanosec = 100_000_000
+    msg.ego.x, msg.ego.y, msg.ego.yaw = 3.0, -2.0, 0.25
+    msg.ego.speed, msg.ego.acceleration = speed, acceleration
+    msg.agents = [AgentState(id=7, type=AgentState.TYPE_PEDESTRIAN, valid=True, x=10.0, y=1.5,
+                             yaw=math.pi / 2, vx=0.0, vy=1.2, length=0.8, width=0.8, height=1.8)]
+    return msg
+
+
+def test_scene_state_and_label_service_in_process(ros_context):
+    from opted_interfaces.msg import SceneState
+    from opted_interfaces.srv import LabelState
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    from opted_teacher.ros.label_server import LabelServer
+
+    server = LabelServer(context=ros_context)
+    peer = Node('wiring_peer', context=ros_context)
+    received = []
+    peer.create_subscription(SceneState, '/wiring/scene_state', received.append, 10)
+    publisher = peer.create_publisher(SceneState, '/wiring/scene_state', 10)
+    client = peer.create_client(LabelState, '/teacher/label_state')
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(server)
+    executor.add_node(peer)
+    assert client.wait_for_service(timeout_sec=10.0)
+
+    state = _scene_state()
+    assert _spin_until(executor, lambda: publisher.get_subscription_count() > 0)
+    publisher.publish(state)
+    assert _spin_until(executor, lambda: received)
+    got = received[0]
+    assert (got.scene_id, got.step, got.header.frame_id) == ('wiring#0', 11, 'map')
+    assert (got.ego.x, got.ego.yaw, got.ego.speed) == (3.0, 0.25, 12.0)
+    assert len(got.agents) == 1 and got.agents[0].id == 7
+    assert got.agents[0].type == got.agents[0].TYPE_PEDESTRIAN and got.agents[0].vy == pytest.approx(1.2)
+
+    def call(request):
+        future = client.call_async(request)
+        assert _spin_until(executor, future.done)
+        return future.result()
+
+    ok = call(LabelState.Request(state=got, waypoint_times=TIMES))
+    assert ok.status == LabelState.Response.STATUS_OK, ok.message
+    assert ok.plan.header.frame_id == 'base_link'
+    assert (ok.plan.header.stamp.sec, ok.plan.header.stamp.nanosec) == (1, 100_000_000)
+    assert [w.t for w in ok.plan.waypoints] == TIMES
+    assert [w.x for w in ok.plan.waypoints] == pytest.approx([12.0 * t for t in TIMES])
+    assert ok.action.acceleration_std > 0.0
+
+    bad_times = call(LabelState.Request(state=got, waypoint_times=[1.0, 0.5]))
+    assert bad_times.status == LabelState.Response.STATUS_INVALID_REQUEST
+    assert 'strictly increase' in bad_times.message and not bad_times.plan.waypoints
+
+    got.ego.speed = float('nan')
+    bad_state = call(LabelState.Request(state=got, waypoint_times=TIMES))
+    assert bad_state.status == LabelState.Response.STATUS_INVALID_REQUEST
+    assert 'state.ego.speed' in bad_state.message
+
+    executor.shutdown()
+    server.destroy_node()
+    peer.destroy_node()
+
+
+def test_label_server_entry_point_answers_across_processes(ros_context):
+    """The installed console script runs as its own process and serves the test process."""
+    from opted_interfaces.srv import LabelState
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    script = Path(sys.prefix) / 'lib' / 'opted_teacher' / 'label_server'
+    assert script.is_file(), f'entry point not installed at {script}'
+    proc = subprocess.Popen([str(script), '--ros-args', '-p', 'max_horizon_s:=3.0'],
+                            env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        node = Node('wiring_remote_client', context=ros_context)
+        client = node.create_client(LabelState, '/teacher/label_state')
+        assert client.wait_for_service(timeout_sec=20.0), 'label_server process did not come up'
+        executor = SingleThreadedExecutor(context=ros_context)
+        executor.add_node(node)
+        future = client.call_async(LabelState.Request(state=_scene_state(5.0, -1.0),
+                                                      waypoint_times=[1.0, 2.0, 3.0]))
+        assert _spin_until(executor, future.done, 20.0)
+        answer = future.result()
+        assert answer.status == LabelState.Response.STATUS_OK, answer.message
+        assert [w.x for w in answer.plan.waypoints] == pytest.approx([4.5, 8.0, 10.5])
+        # The ROS parameter reached the core: 4 s exceeds the 3 s horizon set on the command line.
+        future = client.call_async(LabelState.Request(state=_scene_state(), waypoint_times=[4.0]))
+        assert _spin_until(executor, future.done, 20.0)
+        assert future.result().status == LabelState.Response.STATUS_INVALID_REQUEST
+        executor.shutdown()
+        node.destroy_node()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
