@@ -1,0 +1,265 @@
+"""Per-environment numba kernels of the render-free simulator: measurements and observations.
+
+Every function works on one environment i of a batch and reads the packed SceneBank arrays
+(bank.py); simulator.py loops over the batch inside one compiled call, so there is no Python in
+the per-step path.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from opted_sim.geometry import (
+    box_corners, boxes_overlap, point_in_box, point_segment_distance, segment_touches_box,
+)
+
+NONE, FRONT, REAR, LATERAL = 0, 1, 2, 3          # metrics.CollisionKind
+LANE, ROAD_EDGE = 1, 2                           # scenes.model.RoadType
+LIGHT_STOP, LIGHT_CAUTION = 1, 2                 # scenes.model.LightState
+
+EGO_FEATURES = 9
+AGENT_FEATURES = 7
+ROAD_FEATURES = 7
+
+# Observation normalisation (positions, speeds, sizes): values of order one for typical scenes.
+POS_SCALE = 50.0
+SPEED_SCALE = 30.0
+LENGTH_SCALE = 10.0
+WIDTH_SCALE = 5.0
+
+
+@numba.njit(cache=True)
+def cell_list(bank_grid_origin, bank_grid_shape, bank_grid_map_offset, bank_grid_map, cell_m,
+              scene, x, y):
+    """Row of cell_segments for position (x, y) of a scene, -1 outside the precomputed region."""
+    gx = int(np.floor((x - bank_grid_origin[scene, 0]) / cell_m))
+    gy = int(np.floor((y - bank_grid_origin[scene, 1]) / cell_m))
+    nx, ny = bank_grid_shape[scene, 0], bank_grid_shape[scene, 1]
+    if gx < 0 or gy < 0 or gx >= nx or gy >= ny:
+        return -1
+    return bank_grid_map[bank_grid_map_offset[scene] + gx * ny + gy]
+
+
+@numba.njit(cache=True)
+def nearest_segments(seg_offset, seg_a, seg_b, cell_segments, row, scene, x, y, out):
+    """Fill out (K,) with the scene's segments nearest to (x, y): the cell's precomputed list, or
+    an exact search where the position lies outside the precomputed region. Returns the count."""
+    k = out.shape[0]
+    if row >= 0:
+        n = 0
+        for j in range(k):
+            s = cell_segments[row, j]
+            out[j] = s
+            if s >= 0:
+                n += 1
+        return n
+    lo, hi = seg_offset[scene], seg_offset[scene + 1]
+    d = np.empty(hi - lo)
+    for s in range(lo, hi):
+        d[s - lo] = point_segment_distance(x, y, seg_a[s, 0], seg_a[s, 1], seg_b[s, 0],
+                                           seg_b[s, 1])[0]
+    order = np.argsort(d)
+    n = min(k, hi - lo)
+    for j in range(k):
+        out[j] = lo + order[j] if j < n else -1
+    return n
+
+
+@numba.njit(cache=True)
+def project_on_route(route_xy, route_s, route_len, scene, x, y, hint, window):
+    """Nearest point of the scene's route polyline to (x, y), searching segments around `hint`
+    (all segments when window < 0). Returns (distance, arc length, segment index)."""
+    n = route_len[scene]
+    if n == 1:
+        dx, dy = x - route_xy[scene, 0, 0], y - route_xy[scene, 0, 1]
+        return np.sqrt(dx * dx + dy * dy), 0.0, 0
+    lo, hi = 0, n - 1
+    if window >= 0:
+        lo = max(0, hint - window)
+        hi = min(n - 1, hint + 3 * window)
+    best_d, best_s, best_k = np.inf, 0.0, lo
+    for k in range(lo, hi):
+        ax, ay = route_xy[scene, k, 0], route_xy[scene, k, 1]
+        bx, by = route_xy[scene, k + 1, 0], route_xy[scene, k + 1, 1]
+        d, u = point_segment_distance(x, y, ax, ay, bx, by)
+        if d < best_d:
+            best_d = d
+            best_s = route_s[scene, k] + u * (route_s[scene, k + 1] - route_s[scene, k])
+            best_k = k
+    return best_d, best_s, best_k
+
+
+@numba.njit(cache=True)
+def classify_collision(ego_poly, agent_xy, agent_yaw, agent_valid, agent_size, agent_lo,
+                       agent_hi, ego_agent, t, ex, ey, radius, agent_scale, poly):
+    """Worst collision of the ego box this step: FRONT/LATERAL (at fault) over REAR over NONE.
+
+    An actor touching the ego's front bumper (edge 0) is a front collision, else touching the
+    rear bumper (edge 2) a rear one, else lateral (AlpaSim's rule)."""
+    worst = NONE
+    for j in range(agent_lo, agent_hi):
+        if j == ego_agent or not agent_valid[j, t]:
+            continue
+        dx, dy = agent_xy[j, t, 0] - ex, agent_xy[j, t, 1] - ey
+        if dx * dx + dy * dy > radius * radius:
+            continue
+        box_corners(agent_xy[j, t, 0], agent_xy[j, t, 1], agent_yaw[j, t],
+                    agent_scale * agent_size[j, 0], agent_scale * agent_size[j, 1], poly)
+        if not boxes_overlap(ego_poly, poly):
+            continue
+        if _edge_touches(poly, ego_poly, 0):
+            return FRONT
+        if _edge_touches(poly, ego_poly, 2):
+            kind = REAR
+        else:
+            kind = LATERAL
+        if kind == LATERAL:
+            worst = LATERAL
+        elif worst == NONE:
+            worst = REAR
+    return worst
+
+
+@numba.njit(cache=True, inline='always')
+def _edge_touches(poly, ego_poly, edge):
+    a, b = edge, (edge + 1) % 4
+    return segment_touches_box(poly, ego_poly[a, 0], ego_poly[a, 1], ego_poly[b, 0], ego_poly[b, 1])
+
+
+@numba.njit(cache=True)
+def is_offroad(ego_poly, segs, count, seg_a, seg_b, seg_type, lane_half_width):
+    """AlpaSim's rule: not off-road while the lanes contain the ego polygon (every corner within
+    lane_half_width of a lane centreline); otherwise off-road iff the polygon touches a road edge."""
+    contained = True
+    for c in range(4):
+        px, py = ego_poly[c, 0], ego_poly[c, 1]
+        inside = False
+        for j in range(count):
+            s = segs[j]
+            if s < 0 or seg_type[s] != LANE:
+                continue
+            d = point_segment_distance(px, py, seg_a[s, 0], seg_a[s, 1], seg_b[s, 0], seg_b[s, 1])[0]
+            if d <= lane_half_width:
+                inside = True
+                break
+        if not inside:
+            contained = False
+            break
+    if contained:
+        return False
+    for j in range(count):
+        s = segs[j]
+        if s < 0 or seg_type[s] != ROAD_EDGE:
+            continue
+        if segment_touches_box(ego_poly, seg_a[s, 0], seg_a[s, 1], seg_b[s, 0], seg_b[s, 1]):
+            return True
+    return False
+
+
+@numba.njit(cache=True)
+def lane_alignment(segs, count, seg_a, seg_b, seg_type, x, y, yaw):
+    """Distance to, and absolute heading error from, the nearest lane centreline segment that runs
+    within 90 degrees of the ego heading (the nearest lane of any direction if none does)."""
+    best_d, best_e = np.inf, np.pi
+    any_d, any_e = np.inf, np.pi
+    for j in range(count):
+        s = segs[j]
+        if s < 0 or seg_type[s] != LANE:
+            continue
+        ax, ay, bx, by = seg_a[s, 0], seg_a[s, 1], seg_b[s, 0], seg_b[s, 1]
+        if ax == bx and ay == by:
+            continue
+        d = point_segment_distance(x, y, ax, ay, bx, by)[0]
+        e = yaw - np.arctan2(by - ay, bx - ax)
+        e = abs(np.pi - np.mod(np.pi - e, 2.0 * np.pi))
+        if d < any_d:
+            any_d, any_e = d, e
+        if e < 0.5 * np.pi and d < best_d:
+            best_d, best_e = d, e
+    if best_d == np.inf:
+        return any_d, any_e
+    return best_d, best_e
+
+
+@numba.njit(cache=True)
+def write_observation(ego_obs, agent_obs, agent_mask, road_obs, road_type, road_mask,
+                      segs, count, seg_a, seg_b, seg_type, seg_light, light_states,
+                      agent_xy, agent_yaw, agent_vel, agent_valid, agent_size, agent_lo, agent_hi,
+                      ego_agent, t, rx, ry, yaw, speed, accel, steer, length, width, goal_x, goal_y,
+                      collided, offroad, max_steer, agent_radius, scratch_d, scratch_j):
+    """Egocentric, normalised observation at the rear axle (rx, ry, yaw), written in place."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    gx, gy = goal_x - rx, goal_y - ry
+    ego_obs[0] = (c * gx + s * gy) / POS_SCALE
+    ego_obs[1] = (-s * gx + c * gy) / POS_SCALE
+    ego_obs[2] = speed / SPEED_SCALE
+    ego_obs[3] = width / WIDTH_SCALE
+    ego_obs[4] = length / LENGTH_SCALE
+    ego_obs[5] = 1.0 if collided else 0.0
+    ego_obs[6] = 1.0 if offroad else 0.0
+    ego_obs[7] = accel / 8.0
+    ego_obs[8] = steer / max_steer
+
+    # Partners: every valid agent within agent_radius, the nearest ones if there are too many.
+    n = 0
+    r2 = agent_radius * agent_radius
+    for j in range(agent_lo, agent_hi):
+        if j == ego_agent or not agent_valid[j, t]:
+            continue
+        dx, dy = agent_xy[j, t, 0] - rx, agent_xy[j, t, 1] - ry
+        d2 = dx * dx + dy * dy
+        if d2 <= r2:
+            scratch_d[n] = d2
+            scratch_j[n] = j
+            n += 1
+    slots = agent_obs.shape[0]
+    if n > slots:
+        order = np.argsort(scratch_d[:n])[:slots]
+        for k in range(slots):
+            scratch_j[k] = scratch_j[order[k]] if k < order.shape[0] else 0
+        n = slots
+    for k in range(slots):
+        if k >= n:
+            agent_mask[k] = False
+            agent_obs[k, :] = 0.0
+            continue
+        j = scratch_j[k]
+        dx, dy = agent_xy[j, t, 0] - rx, agent_xy[j, t, 1] - ry
+        rel = agent_yaw[j, t] - yaw
+        agent_obs[k, 0] = (c * dx + s * dy) / POS_SCALE
+        agent_obs[k, 1] = (-s * dx + c * dy) / POS_SCALE
+        agent_obs[k, 2] = agent_size[j, 1] / WIDTH_SCALE
+        agent_obs[k, 3] = agent_size[j, 0] / LENGTH_SCALE
+        agent_obs[k, 4] = np.cos(rel)
+        agent_obs[k, 5] = np.sin(rel)
+        agent_obs[k, 6] = np.sqrt(agent_vel[j, t, 0] ** 2 + agent_vel[j, t, 1] ** 2) / SPEED_SCALE
+        agent_mask[k] = True
+
+    # Road segments: midpoint, half-length, direction, traffic-light state, type.
+    for k in range(road_obs.shape[0]):
+        g = segs[k] if k < count else -1
+        if g < 0:
+            road_mask[k] = False
+            road_type[k] = 0
+            road_obs[k, :] = 0.0
+            continue
+        mx = 0.5 * (seg_a[g, 0] + seg_b[g, 0]) - rx
+        my = 0.5 * (seg_a[g, 1] + seg_b[g, 1]) - ry
+        ex, ey = seg_b[g, 0] - seg_a[g, 0], seg_b[g, 1] - seg_a[g, 1]
+        half = 0.5 * np.sqrt(ex * ex + ey * ey)
+        road_obs[k, 0] = (c * mx + s * my) / POS_SCALE
+        road_obs[k, 1] = (-s * mx + c * my) / POS_SCALE
+        road_obs[k, 2] = half / LENGTH_SCALE
+        if half > 0.0:
+            ux, uy = ex / (2.0 * half), ey / (2.0 * half)
+            road_obs[k, 3] = c * ux + s * uy
+            road_obs[k, 4] = -s * ux + c * uy
+        else:
+            road_obs[k, 3] = 0.0
+            road_obs[k, 4] = 0.0
+        light = seg_light[g]
+        state = light_states[light, t] if light >= 0 else 0
+        road_obs[k, 5] = 1.0 if state == LIGHT_STOP else 0.0
+        road_obs[k, 6] = 1.0 if state == LIGHT_CAUTION else 0.0
+        road_type[k] = seg_type[g]
+        road_mask[k] = True
