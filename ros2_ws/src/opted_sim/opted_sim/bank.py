@@ -103,7 +103,14 @@ class SceneBank:
     grid_map_offset: np.ndarray    # (S + 1,) int64 into grid_map
     grid_map: np.ndarray           # (sum nx*ny,) int64 row of cell_segments or -1
     cell_segments: np.ndarray      # (C, K) int32 global segment index sorted by distance, -1 pad
+    cell_distance: np.ndarray      # (C, K) float32 m, segment distance from the cell centre
     cell_m: float
+    # derived per-segment and per-agent values the kernels would otherwise recompute every step
+    seg_mid: np.ndarray            # (G, 2) float32 midpoint
+    seg_dir: np.ndarray            # (G, 2) float32 unit direction (0, 0 for points)
+    seg_half: np.ndarray           # (G,) float32 half-length
+    agent_cos: np.ndarray          # (A_tot, T) float32 cos(yaw)
+    agent_sin: np.ndarray          # (A_tot, T) float32 sin(yaw)
 
     @property
     def num_scenes(self) -> int:
@@ -132,7 +139,7 @@ def pack_scenes(scenes: list[Scene], config: BankConfig = BankConfig()) -> Scene
     grid_origin = np.zeros((num, 2))
     grid_shape = np.zeros((num, 2), np.int64)
     grid_map_offset = np.zeros(num + 1, np.int64)
-    grid_maps, cells = [], []
+    grid_maps, cells, cell_dists = [], [], []
     light_count = 0
     road_cache = {}
     cell_count = 0
@@ -187,9 +194,12 @@ def pack_scenes(scenes: list[Scene], config: BankConfig = BankConfig()) -> Scene
         grid_map = np.full(len(centres), -1, np.int64)
         if len(scene_a) and wanted.any():
             k = min(config.cell_segments, len(scene_a))
-            lists = _nearest_segments(centres[wanted], scene_a, scene_b, k)
+            lists, dists = _nearest_segments(centres[wanted], scene_a, scene_b, k)
             block = np.full((len(lists), config.cell_segments), -1, np.int32)
-            block[:, :k] = np.where(lists >= 0, lists + seg_offset[i], -1)
+            block[:, :k] = lists + seg_offset[i]
+            dist_block = np.full((len(lists), config.cell_segments), np.inf, np.float32)
+            dist_block[:, :k] = dists
+            cell_dists.append(dist_block)
             grid_map[wanted] = cell_count + np.arange(len(lists))
             cell_count += len(lists)
             cells.append(block)
@@ -199,21 +209,30 @@ def pack_scenes(scenes: list[Scene], config: BankConfig = BankConfig()) -> Scene
     def cat(parts, shape, dtype):
         return np.concatenate(parts).astype(dtype) if parts else np.zeros(shape, dtype)
 
+    all_a, all_b = cat(seg_a, (0, 2), np.float32), cat(seg_b, (0, 2), np.float32)
+    delta = (all_b - all_a).astype(np.float64)
+    length = np.linalg.norm(delta, axis=1)
+    unit = np.where(length[:, None] > 0, delta / np.maximum(length, 1e-12)[:, None], 0.0)
+    all_yaw = cat(yaw, (0, t_max), np.float32)
+
     return SceneBank(
         scene_ids=tuple(s.scene_id for s in scenes),
         num_steps=np.array([s.num_steps for s in scenes], np.int64),
         agent_offset=agent_offset, agent_xy=cat(xy, (0, t_max, 2), np.float32),
-        agent_yaw=cat(yaw, (0, t_max), np.float32), agent_vel=cat(vel, (0, t_max, 2), np.float32),
+        agent_yaw=all_yaw, agent_vel=cat(vel, (0, t_max, 2), np.float32),
         agent_valid=cat(valid, (0, t_max), np.bool_), agent_size=cat(size, (0, 2), np.float32),
         agent_type=cat(types, (0,), np.int8), ego_agent=np.array(ego, np.int64),
         route_xy=route_xy, route_s=route_s, route_len=route_len,
-        seg_offset=seg_offset, seg_a=cat(seg_a, (0, 2), np.float32),
-        seg_b=cat(seg_b, (0, 2), np.float32), seg_type=cat(seg_type, (0,), np.int8),
+        seg_offset=seg_offset, seg_a=all_a, seg_b=all_b, seg_type=cat(seg_type, (0,), np.int8),
         seg_light=cat(seg_light, (0,), np.int64),
         light_states=(np.stack(light_rows) if light_rows else np.zeros((0, t_max), np.int8)),
         grid_origin=grid_origin, grid_shape=grid_shape, grid_map_offset=grid_map_offset,
         grid_map=cat(grid_maps, (0,), np.int64),
-        cell_segments=cat(cells, (0, config.cell_segments), np.int32), cell_m=config.cell_m)
+        cell_segments=cat(cells, (0, config.cell_segments), np.int32),
+        cell_distance=cat(cell_dists, (0, config.cell_segments), np.float32), cell_m=config.cell_m,
+        seg_mid=(0.5 * (all_a + all_b)).astype(np.float32), seg_dir=unit.astype(np.float32),
+        seg_half=(0.5 * length).astype(np.float32), agent_cos=np.cos(all_yaw),
+        agent_sin=np.sin(all_yaw))
 
 
 def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -226,7 +245,8 @@ def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.n
 
 
 def _nearest_segments(centres: np.ndarray, a: np.ndarray, b: np.ndarray, k: int) -> np.ndarray:
-    """(M, 2) cell centres -> (M, k) local segment indices sorted by exact distance.
+    """(M, 2) cell centres -> (M, k) local segment indices sorted by exact distance, and those
+    distances.
 
     Candidates are the segments with the nearest midpoints (segments are at most max_segment_m
     long, so a generous candidate count contains the exact nearest k).
@@ -236,7 +256,7 @@ def _nearest_segments(centres: np.ndarray, a: np.ndarray, b: np.ndarray, k: int)
     idx = idx.reshape(len(centres), candidates)
     d = _point_segment_distance(centres, a[idx], b[idx])
     order = np.argsort(d, axis=1, kind='stable')[:, :k]
-    return np.take_along_axis(idx, order, 1)
+    return np.take_along_axis(idx, order, 1), np.take_along_axis(d, order, 1)
 
 
 LIGHT_STOPS = (int(LightState.STOP), int(LightState.CAUTION))

@@ -41,15 +41,19 @@ def cell_list(bank_grid_origin, bank_grid_shape, bank_grid_map_offset, bank_grid
 
 
 @numba.njit(cache=True)
-def nearest_segments(seg_offset, seg_a, seg_b, cell_segments, row, scene, x, y, out):
-    """Fill out (K,) with the scene's segments nearest to (x, y): the cell's precomputed list, or
-    an exact search where the position lies outside the precomputed region. Returns the count."""
+def nearest_segments(seg_offset, seg_a, seg_b, cell_segments, cell_distance, row, scene, x, y,
+                     out, out_dist):
+    """Fill out (K,) with the scene's segments nearest to (x, y) and out_dist with their distance
+    from the reference point: the cell's precomputed list (distances from the cell centre), or an
+    exact search where (x, y) lies outside the precomputed region. Returns the count; callers
+    add the cell's half-diagonal to distance bounds when row >= 0."""
     k = out.shape[0]
     if row >= 0:
         n = 0
         for j in range(k):
             s = cell_segments[row, j]
             out[j] = s
+            out_dist[j] = cell_distance[row, j]
             if s >= 0:
                 n += 1
         return n
@@ -58,10 +62,23 @@ def nearest_segments(seg_offset, seg_a, seg_b, cell_segments, row, scene, x, y, 
     for s in range(lo, hi):
         d[s - lo] = point_segment_distance(x, y, seg_a[s, 0], seg_a[s, 1], seg_b[s, 0],
                                            seg_b[s, 1])[0]
-    order = np.argsort(d)
     n = min(k, hi - lo)
+    if n == 0:
+        out[:] = -1
+        out_dist[:] = np.inf
+        return 0
+    # Linear-time selection of the k nearest, then a sort of those k only.
+    kth = np.partition(d, n - 1)[n - 1]
+    chosen = np.empty(n, np.int64)
+    m = 0
+    for s in range(hi - lo):
+        if d[s] <= kth and m < n:
+            chosen[m] = s
+            m += 1
+    order = np.argsort(d[chosen])
     for j in range(k):
-        out[j] = lo + order[j] if j < n else -1
+        out[j] = lo + chosen[order[j]] if j < n else -1
+        out_dist[j] = d[chosen[order[j]]] if j < n else np.inf
     return n
 
 
@@ -127,16 +144,22 @@ def _edge_touches(poly, ego_poly, edge):
 
 
 @numba.njit(cache=True)
-def is_offroad(ego_poly, segs, count, seg_a, seg_b, seg_type, lane_half_width):
+def is_offroad(ego_poly, segs, segd, count, slack, seg_a, seg_b, seg_type, lane_half_width,
+               ego_radius):
     """AlpaSim's rule: not off-road while the lanes contain the ego polygon (every corner within
-    lane_half_width of a lane centreline); otherwise off-road iff the polygon touches a road edge."""
+    lane_half_width of a lane centreline); otherwise off-road iff the polygon touches a road edge.
+    segd are the list's distances from a point within `slack` of the ego centre; ego_radius bounds
+    the centre-to-corner distance, so farther segments are skipped (the list is sorted)."""
     contained = True
+    reach = ego_radius + lane_half_width + slack
     for c in range(4):
         px, py = ego_poly[c, 0], ego_poly[c, 1]
         inside = False
         for j in range(count):
+            if segd[j] > reach:
+                break
             s = segs[j]
-            if s < 0 or seg_type[s] != LANE:
+            if seg_type[s] != LANE:
                 continue
             d = point_segment_distance(px, py, seg_a[s, 0], seg_a[s, 1], seg_b[s, 0], seg_b[s, 1])[0]
             if d <= lane_half_width:
@@ -147,9 +170,12 @@ def is_offroad(ego_poly, segs, count, seg_a, seg_b, seg_type, lane_half_width):
             break
     if contained:
         return False
+    reach = ego_radius + slack
     for j in range(count):
+        if segd[j] > reach:
+            break
         s = segs[j]
-        if s < 0 or seg_type[s] != ROAD_EDGE:
+        if seg_type[s] != ROAD_EDGE:
             continue
         if segment_touches_box(ego_poly, seg_a[s, 0], seg_a[s, 1], seg_b[s, 0], seg_b[s, 1]):
             return True
@@ -157,34 +183,34 @@ def is_offroad(ego_poly, segs, count, seg_a, seg_b, seg_type, lane_half_width):
 
 
 @numba.njit(cache=True)
-def lane_alignment(segs, count, seg_a, seg_b, seg_type, x, y, yaw):
+def lane_alignment(segs, segd, count, slack, seg_a, seg_b, seg_dir, seg_type, x, y, yaw):
     """Distance to, and absolute heading error from, the nearest lane centreline segment that runs
     within 90 degrees of the ego heading (the nearest lane of any direction if none does)."""
-    best_d, best_e = np.inf, np.pi
-    any_d, any_e = np.inf, np.pi
+    c, s_ = np.cos(yaw), np.sin(yaw)
+    best_d, best_cos = np.inf, -1.0
+    any_d, any_cos = np.inf, -1.0
     for j in range(count):
+        if segd[j] - slack > best_d:
+            break       # sorted: no later segment can be nearer
         s = segs[j]
-        if s < 0 or seg_type[s] != LANE:
+        if seg_type[s] != LANE or (seg_dir[s, 0] == 0.0 and seg_dir[s, 1] == 0.0):
             continue
-        ax, ay, bx, by = seg_a[s, 0], seg_a[s, 1], seg_b[s, 0], seg_b[s, 1]
-        if ax == bx and ay == by:
-            continue
-        d = point_segment_distance(x, y, ax, ay, bx, by)[0]
-        e = yaw - np.arctan2(by - ay, bx - ax)
-        e = abs(np.pi - np.mod(np.pi - e, 2.0 * np.pi))
+        d = point_segment_distance(x, y, seg_a[s, 0], seg_a[s, 1], seg_b[s, 0], seg_b[s, 1])[0]
+        cos_e = seg_dir[s, 0] * c + seg_dir[s, 1] * s_
         if d < any_d:
-            any_d, any_e = d, e
-        if e < 0.5 * np.pi and d < best_d:
-            best_d, best_e = d, e
+            any_d, any_cos = d, cos_e
+        if cos_e > 0.0 and d < best_d:
+            best_d, best_cos = d, cos_e
     if best_d == np.inf:
-        return any_d, any_e
-    return best_d, best_e
+        best_d, best_cos = any_d, any_cos
+    return best_d, np.arccos(min(1.0, max(-1.0, best_cos)))
 
 
 @numba.njit(cache=True)
 def write_observation(ego_obs, agent_obs, agent_mask, road_obs, road_type, road_mask,
-                      segs, count, seg_a, seg_b, seg_type, seg_light, light_states,
-                      agent_xy, agent_yaw, agent_vel, agent_valid, agent_size, agent_lo, agent_hi,
+                      segs, count, seg_mid, seg_dir, seg_half, seg_type, seg_light, light_states,
+                      agent_xy, agent_cos, agent_sin, agent_vel, agent_valid, agent_size, agent_lo,
+                      agent_hi,
                       ego_agent, t, rx, ry, yaw, speed, accel, steer, length, width, goal_x, goal_y,
                       collided, offroad, max_steer, agent_radius, scratch_d, scratch_j):
     """Egocentric, normalised observation at the rear axle (rx, ry, yaw), written in place."""
@@ -225,13 +251,13 @@ def write_observation(ego_obs, agent_obs, agent_mask, road_obs, road_type, road_
             continue
         j = scratch_j[k]
         dx, dy = agent_xy[j, t, 0] - rx, agent_xy[j, t, 1] - ry
-        rel = agent_yaw[j, t] - yaw
+        ac, as_ = agent_cos[j, t], agent_sin[j, t]
         agent_obs[k, 0] = (c * dx + s * dy) / POS_SCALE
         agent_obs[k, 1] = (-s * dx + c * dy) / POS_SCALE
         agent_obs[k, 2] = agent_size[j, 1] / WIDTH_SCALE
         agent_obs[k, 3] = agent_size[j, 0] / LENGTH_SCALE
-        agent_obs[k, 4] = np.cos(rel)
-        agent_obs[k, 5] = np.sin(rel)
+        agent_obs[k, 4] = ac * c + as_ * s       # cos(agent yaw - ego yaw)
+        agent_obs[k, 5] = as_ * c - ac * s       # sin(agent yaw - ego yaw)
         agent_obs[k, 6] = np.sqrt(agent_vel[j, t, 0] ** 2 + agent_vel[j, t, 1] ** 2) / SPEED_SCALE
         agent_mask[k] = True
 
@@ -243,20 +269,13 @@ def write_observation(ego_obs, agent_obs, agent_mask, road_obs, road_type, road_
             road_type[k] = 0
             road_obs[k, :] = 0.0
             continue
-        mx = 0.5 * (seg_a[g, 0] + seg_b[g, 0]) - rx
-        my = 0.5 * (seg_a[g, 1] + seg_b[g, 1]) - ry
-        ex, ey = seg_b[g, 0] - seg_a[g, 0], seg_b[g, 1] - seg_a[g, 1]
-        half = 0.5 * np.sqrt(ex * ex + ey * ey)
+        mx, my = seg_mid[g, 0] - rx, seg_mid[g, 1] - ry
+        ux, uy = seg_dir[g, 0], seg_dir[g, 1]
         road_obs[k, 0] = (c * mx + s * my) / POS_SCALE
         road_obs[k, 1] = (-s * mx + c * my) / POS_SCALE
-        road_obs[k, 2] = half / LENGTH_SCALE
-        if half > 0.0:
-            ux, uy = ex / (2.0 * half), ey / (2.0 * half)
-            road_obs[k, 3] = c * ux + s * uy
-            road_obs[k, 4] = -s * ux + c * uy
-        else:
-            road_obs[k, 3] = 0.0
-            road_obs[k, 4] = 0.0
+        road_obs[k, 2] = seg_half[g] / LENGTH_SCALE
+        road_obs[k, 3] = c * ux + s * uy
+        road_obs[k, 4] = -s * ux + c * uy
         light = seg_light[g]
         state = light_states[light, t] if light >= 0 else 0
         road_obs[k, 5] = 1.0 if state == LIGHT_STOP else 0.0

@@ -40,8 +40,9 @@ class SimConfig:
         'doc': 'fraction the ego box is shrunk for collision checks (AlpaSim: 2 %)'})
     agent_box_scale: float = field(default=1.0, metadata={
         'doc': 'scale of the other agents boxes in collision checks (PufferDrive uses 0.7)'})
-    lane_half_width_m: float = field(default=2.0, metadata={
-        'doc': 'm, an ego corner within this distance of a lane centreline is inside the lanes'})
+    lane_half_width_m: float = field(default=1.75, metadata={
+        'doc': 'm, an ego corner within this distance of a lane centreline is inside the lanes '
+               '(half a 3.5 m lane)'})
     route_max_distance_m: float = field(default=4.0, metadata={
         'doc': 'm, D_max of Eq. (1): route progress counts only this close to the route'})
     goal_radius_m: float = field(default=2.0, metadata={'doc': 'm, the goal counts as reached'})
@@ -250,7 +251,8 @@ class Simulator:
                 b.agent_size, b.ego_agent, b.route_xy, b.route_s, b.route_len, b.seg_offset,
                 b.seg_a, b.seg_b, b.seg_type, b.seg_light, b.light_states, b.grid_origin,
                 b.grid_shape, b.grid_map_offset, b.grid_map, b.cell_segments, b.cell_m,
-                self.expert_actions, self.long_scene,
+                self.expert_actions, self.long_scene, b.cell_distance, b.seg_mid, b.seg_dir,
+                b.seg_half, b.agent_cos, b.agent_sin,
                 st.scene, st.t, st.start, st.ego, st.route_k, st.rc, st.goal_step,
                 m.collision, m.offroad, m.route_distance, m.progress, m.rc_delta, m.lane_distance,
                 m.lane_heading_error, m.goal_reached, m.ego_centre,
@@ -262,11 +264,12 @@ class Simulator:
 
 
 @numba.njit(cache=True)
-def _measure_observe(i, full_search, reset_rc, polys, segs, scratch_d, scratch_j,
+def _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scratch_j,
                      num_steps, agent_offset, agent_xy, agent_yaw, agent_vel, agent_valid,
                      agent_size, ego_agent, route_xy, route_s, route_len, seg_offset, seg_a, seg_b,
                      seg_type, seg_light, light_states, grid_origin, grid_shape, grid_map_offset,
-                     grid_map, cell_segments, cell_m, expert_actions, long_scene,
+                     grid_map, cell_segments, cell_m, expert_actions, long_scene, cell_distance,
+                     seg_mid, seg_dir, seg_half, agent_cos, agent_sin,
                      scene, tt, start, ego, route_k, rc, goal_step,
                      m_collision, m_offroad, m_route_distance, m_progress, m_rc_delta,
                      m_lane_distance, m_lane_heading_error, m_goal_reached, m_ego_centre,
@@ -286,9 +289,14 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, scratch_d, scratch_j
         ego_poly, agent_xy, agent_yaw, agent_valid, agent_size, agent_offset[sc],
         agent_offset[sc + 1], j_ego, t, cx, cy, collision_radius, agent_scale, polys[1])
     row = K.cell_list(grid_origin, grid_shape, grid_map_offset, grid_map, cell_m, sc, cx, cy)
-    count = K.nearest_segments(seg_offset, seg_a, seg_b, cell_segments, row, sc, cx, cy, segs)
-    m_offroad[i] = K.is_offroad(ego_poly, segs, count, seg_a, seg_b, seg_type, lane_half_width)
-    lane_d, lane_e = K.lane_alignment(segs, count, seg_a, seg_b, seg_type, cx, cy, yaw)
+    count = K.nearest_segments(seg_offset, seg_a, seg_b, cell_segments, cell_distance, row, sc,
+                               cx, cy, segs, segd)
+    slack = 0.7072 * cell_m if row >= 0 else 0.0      # centre of the cell to any point in it
+    ego_radius = 0.5 * np.sqrt(length * length + width * width)
+    m_offroad[i] = K.is_offroad(ego_poly, segs, segd, count, slack, seg_a, seg_b, seg_type,
+                                lane_half_width, ego_radius)
+    lane_d, lane_e = K.lane_alignment(segs, segd, count, slack, seg_a, seg_b, seg_dir, seg_type,
+                                      cx, cy, yaw)
     m_lane_distance[i], m_lane_heading_error[i] = lane_d, lane_e
 
     d, s, k = K.project_on_route(route_xy, route_s, route_len, sc, cx, cy, route_k[i],
@@ -317,8 +325,9 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, scratch_d, scratch_j
         gx, gy = agent_xy[j_ego, g, 0], agent_xy[j_ego, g, 1]
 
     K.write_observation(o_ego[i], o_agents[i], o_agent_mask[i], o_roads[i], o_road_type[i],
-                        o_road_mask[i], segs, count, seg_a, seg_b, seg_type, seg_light,
-                        light_states, agent_xy, agent_yaw, agent_vel, agent_valid, agent_size,
+                        o_road_mask[i], segs, count, seg_mid, seg_dir, seg_half, seg_type, seg_light,
+                        light_states, agent_xy, agent_cos, agent_sin, agent_vel, agent_valid,
+                        agent_size,
                         agent_offset[sc], agent_offset[sc + 1], j_ego, t, x, y, yaw, ego[i, 3],
                         ego[i, 4], ego[i, 5], length, width, gx, gy, m_collision[i] != K.NONE,
                         m_offroad[i], max_steer, agent_radius, scratch_d, scratch_j)
@@ -328,32 +337,31 @@ def _scratch(args):
     agent_offset, cell_segments = args[1], args[21]
     most_agents = int(np.max(np.diff(agent_offset)))
     return (np.zeros((2, 4, 2)), np.zeros(cell_segments.shape[1], np.int64),
-            np.zeros(most_agents), np.zeros(most_agents, np.int64))
+            np.zeros(cell_segments.shape[1]), np.zeros(most_agents),
+            np.zeros(most_agents, np.int64))
 
 
 def _refresh(envs, *args, full_search, reset_rc):
-    polys, segs, scratch_d, scratch_j = _scratch(args)
-    _refresh_kernel(np.asarray(envs, np.int64), full_search, reset_rc, polys, segs, scratch_d,
-                    scratch_j, *args)
+    _refresh_kernel(np.asarray(envs, np.int64), full_search, reset_rc, *_scratch(args), *args)
 
 
 @numba.njit(cache=True)
-def _refresh_kernel(envs, full_search, reset_rc, polys, segs, scratch_d, scratch_j, *args):
+def _refresh_kernel(envs, full_search, reset_rc, polys, segs, segd, scratch_d, scratch_j, *args):
     for i in envs:
-        _measure_observe(i, full_search, reset_rc, polys, segs, scratch_d, scratch_j, *args)
+        _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scratch_j, *args)
 
 
 def _step_all(actions, *args):
-    polys, segs, scratch_d, scratch_j = _scratch(args)
-    _step_kernel(actions, polys, segs, scratch_d, scratch_j, *args)
+    _step_kernel(actions, *_scratch(args), *args)
 
 
 @numba.njit(cache=True)
-def _step_kernel(actions, polys, segs, scratch_d, scratch_j, *args):
+def _step_kernel(actions, polys, segs, segd, scratch_d, scratch_j, *args):
     (num_steps, agent_offset, agent_xy, agent_yaw, agent_vel, agent_valid, agent_size, ego_agent,
      route_xy, route_s, route_len, seg_offset, seg_a, seg_b, seg_type, seg_light, light_states,
      grid_origin, grid_shape, grid_map_offset, grid_map, cell_segments, cell_m, expert_actions,
-     long_scene, scene, tt, start, ego, route_k, rc, goal_step,
+     long_scene, cell_distance, seg_mid, seg_dir, seg_half, agent_cos, agent_sin,
+     scene, tt, start, ego, route_k, rc, goal_step,
      m_collision, m_offroad, m_route_distance, m_progress, m_rc_delta, m_lane_distance,
      m_lane_heading_error, m_goal_reached, m_ego_centre,
      o_ego, o_agents, o_agent_mask, o_roads, o_road_type, o_road_mask,
@@ -380,4 +388,4 @@ def _step_kernel(actions, polys, segs, scratch_d, scratch_j, *args):
                       max_steer, max_v, nxt)
             ego[i, :] = nxt
         tt[i] = t + 1
-        _measure_observe(i, False, False, polys, segs, scratch_d, scratch_j, *args)
+        _measure_observe(i, False, False, polys, segs, segd, scratch_d, scratch_j, *args)

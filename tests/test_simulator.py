@@ -1,0 +1,181 @@
+"""The simulator's per-step measurements and observations on hand-built scenes."""
+import numpy as np
+import pytest
+from hand_scenes import EGO_LENGTH, scene_with, straight_road
+
+from opted_sim.bank import pack_scenes
+from opted_sim.dynamics import VehicleParams
+from opted_sim.kernels import FRONT, LATERAL, NONE, REAR
+from opted_sim.simulator import SimConfig, Simulator
+
+PARAMS = VehicleParams()
+
+
+def place(sim, centre_x, centre_y, yaw=0.0, speed=0.0, step=0, env=0):
+    """Put env's ego box centre at (centre_x, centre_y) and return its measurements."""
+    off = PARAMS.rear_axle_offset
+    ego = np.array([[centre_x - off * np.cos(yaw), centre_y - off * np.sin(yaw), yaw, speed, 0, 0]])
+    sim.set_ego_state(np.array([env]), np.array([0]), np.array([step]), ego)
+    return sim.measurements
+
+
+def sim_for(agents=(), **kwargs):
+    return Simulator(pack_scenes([scene_with(list(agents), **kwargs)]), 1)
+
+
+@pytest.mark.parametrize('agent, kind', [
+    ((EGO_LENGTH / 2 + 1.5, 0.0, 0.0, 4.0, 2.0), FRONT),     # box ahead overlapping the front bumper
+    ((-EGO_LENGTH / 2 - 1.5, 0.0, 0.0, 4.0, 2.0), REAR),     # box behind, overlapping the rear bumper
+    ((0.0, 1.8, 0.0, 2.0, 2.0), LATERAL),                    # short box beside, between the bumpers
+    ((0.0, 2.2, 0.0, 2.0, 2.0), NONE),                       # 0.2 m gap beside
+    ((EGO_LENGTH / 2 + 2.05, 0.0, 0.0, 4.0, 2.0), NONE),     # 0.05 m gap ahead
+    ((EGO_LENGTH / 2 + 0.5, 0.0, np.pi / 2, 4.0, 2.0), FRONT),  # crossing in front
+])
+def test_collision_is_classified_against_the_bumpers(agent, kind):
+    sim = sim_for([agent])
+    assert place(sim, 0.0, 0.0).collision[0] == kind
+
+
+def test_front_collision_takes_precedence_over_rear():
+    sim = sim_for([(EGO_LENGTH / 2 + 1.5, 0.0, 0.0, 4.0, 2.0), (-EGO_LENGTH / 2 - 1.5, 0.0, 0.0, 4.0, 2.0)])
+    assert place(sim, 0.0, 0.0).collision[0] == FRONT
+
+
+def test_driving_into_a_parked_car_collides_at_the_front():
+    sim = sim_for([(30.0, 0.0, 0.0, 4.5, 1.9)])
+    place(sim, 0.0, 0.0, speed=10.0)
+    kinds = []
+    for _ in range(40):
+        kinds.append(sim.step(np.zeros((1, 2)))[1].collision[0])
+    first = next(k for k in kinds if k != NONE)
+    assert first == FRONT
+    # Gap 30 - 2.4 - 2.25 = 25.35 m (less 2 % shrink) at 10 m/s: contact during the 26th step.
+    assert kinds.index(first) == 25
+
+
+@pytest.mark.parametrize('centre_y, yaw, offroad', [
+    (0.0, 0.0, False),      # centred in the lane
+    (1.9, 0.0, False),      # corners within 2.0 m + ... of the lane? y=2.9 corner is 2.9 m away: kerb not touched
+    (2.1, 0.0, True),       # the left side touches the kerb at y = 3
+    (1.0, 0.6, True),       # turned towards the kerb: the front-left corner crosses it
+    (10.0, 0.0, False),     # wholly beyond the kerb, not touching it (AlpaSim's rule)
+])
+def test_offroad_at_a_kerb(centre_y, yaw, offroad):
+    sim = sim_for()
+    assert bool(place(sim, 20.0, centre_y, yaw).offroad[0]) == offroad
+
+
+def test_inside_the_union_of_lanes_is_never_offroad():
+    # Two lanes 3.5 m apart: straddling the line between them keeps every corner within 2 m of a
+    # lane centreline, even though a (mis-drawn) kerb runs between them.
+    roads = straight_road(lanes_y=(0.0, 3.5), edges_y=(1.75,))
+    sim = Simulator(pack_scenes([scene_with([], roads=roads)]), 1)
+    assert not place(sim, 20.0, 1.75).offroad[0]
+    assert not place(sim, 20.0, 1.75, yaw=np.pi / 2).offroad[0]   # corners 0.6 m from a lane
+    # A corner 1.85 m from every lane (over the half-width) and the kerb touched: off-road.
+    assert place(sim, 20.0, 0.5, yaw=np.pi / 2).offroad[0]
+
+
+def test_route_distance_progress_and_running_completion():
+    sim = sim_for()
+    # The logged route runs from x = 0 to x = 90 along y = 0.
+    m = place(sim, 45.0, 3.0)
+    assert m.route_distance[0] == pytest.approx(3.0, abs=1e-4)
+    assert m.progress[0] == pytest.approx(0.5, abs=1e-4)
+    m = place(sim, 9.0, 0.0, speed=10.0)
+    assert sim.state.rc[0] == pytest.approx(0.1, abs=1e-4) and m.rc_delta[0] == 0.0
+    total = 0.0
+    for _ in range(10):
+        total += sim.step(np.zeros((1, 2)))[1].rc_delta[0]
+    assert total == pytest.approx(10.0 / 90.0, abs=1e-3)    # 10 m of progress along 90 m
+    assert sim.state.rc[0] == pytest.approx(19.0 / 90.0, abs=1e-3)
+    # Driving back never lowers the running maximum; off the route (> 4 m) nothing is earned.
+    off = PARAMS.rear_axle_offset
+    sim.set_ego_state(np.array([0]), np.array([0]), sim.state.t.copy(),
+                      np.array([[5.0 - off, 0, 0, 0, 0, 0]]), reset_episode=False)
+    assert sim.measurements.rc_delta[0] == 0.0 and sim.state.rc[0] == pytest.approx(19 / 90, abs=1e-3)
+    sim.set_ego_state(np.array([0]), np.array([0]), sim.state.t.copy(),
+                      np.array([[60.0 - off, 5.0, 0, 0, 0, 0]]), reset_episode=False)
+    assert sim.measurements.rc_delta[0] == 0.0
+    sim.set_ego_state(np.array([0]), np.array([0]), sim.state.t.copy(),
+                      np.array([[60.0 - off, 3.0, 0, 0, 0, 0]]), reset_episode=False)
+    assert sim.measurements.rc_delta[0] == pytest.approx(60 / 90 - 19 / 90, abs=1e-3)
+
+
+def test_lane_alignment():
+    m = place(sim_for(), 20.0, 0.7, yaw=0.2)
+    assert m.lane_distance[0] == pytest.approx(0.7, abs=1e-4)
+    assert m.lane_heading_error[0] == pytest.approx(0.2, abs=1e-5)
+
+
+def test_goal_is_the_end_of_a_short_log_and_resampled_on_long_ones():
+    short = sim_for()
+    place(short, 89.0, 0.0, step=0)
+    assert short.state.goal_step[0] == 90 and short.measurements.goal_reached[0]
+    long_sim = sim_for(steps=201)           # 20 s: goals every 4 s
+    place(long_sim, 0.0, 0.0, speed=10.0, step=0)
+    assert long_sim.state.goal_step[0] == 40
+    for _ in range(40):
+        long_sim.step(np.zeros((1, 2)))
+    # Keeping the log's pace reaches each goal as it comes due, and the next one is 4 s later.
+    assert long_sim.state.goal_step[0] == 80
+
+
+def test_observation_is_egocentric_and_masked():
+    sim = sim_for([(30.0, 5.0, np.pi / 2, 4.0, 2.0), (200.0, 0.0, 0.0, 4.0, 2.0)])
+    place(sim, 10.0, 0.0, yaw=np.pi / 2, speed=5.0)
+    o = sim.obs
+    rear_x, rear_y = 10.0, -PARAMS.rear_axle_offset
+    # The ego faces +y, so the agent at (30, 5) is 5 - rear_y ahead and 20 m to the right.
+    assert o.agent_mask[0].sum() == 1                       # the far agent is beyond 50 m
+    assert o.agents[0, 0, 0] == pytest.approx((5.0 - rear_y) / 50.0, abs=1e-5)
+    assert o.agents[0, 0, 1] == pytest.approx(-(30.0 - rear_x) / 50.0, abs=1e-5)
+    assert o.agents[0, 0, 4] == pytest.approx(1.0, abs=1e-6)   # same heading
+    assert o.ego[0, 2] == pytest.approx(5.0 / 30.0)
+    assert o.road_mask[0].sum() == 3 and set(o.road_type[0][o.road_mask[0]]) == {1, 2}
+    assert not o.agent_mask[0, 1:].any() and (o.agents[0, 1:] == 0).all()
+
+
+def test_fork_copies_state_and_leaves_the_parent_alone():
+    sim = Simulator(pack_scenes([scene_with([(60.0, 0.0, 0.0, 4.0, 2.0)])]), 3)
+    sim.reset(np.zeros(3, np.int64))
+    for _ in range(5):
+        sim.step(np.array([[1.0, 0.0], [0.0, 0.05], [-1.0, 0.0]]))
+    before = sim.state.copy()
+    child = sim.fork(np.array([2, 0, 0, 1]))
+    np.testing.assert_array_equal(child.state.ego, before.ego[[2, 0, 0, 1]])
+    np.testing.assert_array_equal(child.obs.ego, sim.obs.ego[[2, 0, 0, 1]])
+    for _ in range(40):
+        child.step(np.tile([0.5, 0.01], (4, 1)))
+    np.testing.assert_array_equal(sim.state.ego, before.ego)
+    assert child.state.t[0] == before.t[2] + 40
+    np.testing.assert_allclose(child.state.ego[1], child.state.ego[2])
+
+
+def test_truncation_at_the_end_of_the_log_and_no_termination():
+    sim = sim_for([(EGO_LENGTH / 2 + 1.5, 0.0, 0.0, 4.0, 2.0)])
+    place(sim, 0.0, 0.0, step=88)
+    _, m, terminated, truncated = sim.step(np.zeros((1, 2)))
+    assert m.collision[0] == FRONT and not terminated[0] and not truncated[0]
+    _, _, terminated, truncated = sim.step(np.zeros((1, 2)))
+    assert truncated[0] and not terminated[0] and sim.state.t[0] == 90
+    sim.step(np.zeros((1, 2)))
+    assert sim.state.t[0] == 90
+
+
+def test_warmup_follows_the_log():
+    sim = Simulator(pack_scenes([scene_with([])]), 1, SimConfig(warmup_steps=5))
+    sim.reset(np.zeros(1, np.int64))
+    for _ in range(5):
+        sim.step(np.array([[-8.0, 0.5]]))                  # ignored during the warm-up
+    assert sim.measurements.ego_centre[0, 0] == pytest.approx(5.0, abs=1e-4)
+    sim.step(np.array([[-8.0, 0.0]]))
+    assert sim.state.ego[0, 3] == pytest.approx(10.0 - 0.8, abs=1e-6)
+
+
+def test_bad_synchronisation_requests_are_rejected():
+    sim = sim_for()
+    with pytest.raises(ValueError, match='non-finite'):
+        sim.set_ego_state(np.array([0]), np.array([0]), np.array([0]), np.full((1, 6), np.nan))
+    with pytest.raises(ValueError, match='step outside'):
+        sim.set_ego_state(np.array([0]), np.array([0]), np.array([91]), np.zeros((1, 6)))
