@@ -105,12 +105,11 @@ class SceneBank:
     cell_segments: np.ndarray      # (C, K) int32 global segment index sorted by distance, -1 pad
     cell_distance: np.ndarray      # (C, K) float32 m, segment distance from the cell centre
     cell_m: float
-    # derived per-segment and per-agent values the kernels would otherwise recompute every step
-    seg_mid: np.ndarray            # (G, 2) float32 midpoint
+    # The hot path's gathers, packed one cache line per item (columns: kernels.F_* / G_*):
     seg_dir: np.ndarray            # (G, 2) float32 unit direction (0, 0 for points)
-    seg_half: np.ndarray           # (G,) float32 half-length
-    agent_cos: np.ndarray          # (A_tot, T) float32 cos(yaw)
-    agent_sin: np.ndarray          # (A_tot, T) float32 sin(yaw)
+    seg_feat: np.ndarray           # (G, 8) float32 midpoint, direction, half-length, type, light
+    agent_frame: np.ndarray        # (T, A_tot, 8) float32 x, y, cos, sin, speed, length, width,
+                                   # valid: a time step's agents of a scene are contiguous
 
     @property
     def num_scenes(self) -> int:
@@ -214,25 +213,39 @@ def pack_scenes(scenes: list[Scene], config: BankConfig = BankConfig()) -> Scene
     length = np.linalg.norm(delta, axis=1)
     unit = np.where(length[:, None] > 0, delta / np.maximum(length, 1e-12)[:, None], 0.0)
     all_yaw = cat(yaw, (0, t_max), np.float32)
+    all_xy, all_vel = cat(xy, (0, t_max, 2), np.float32), cat(vel, (0, t_max, 2), np.float32)
+    all_size, all_valid = cat(size, (0, 2), np.float32), cat(valid, (0, t_max), np.bool_)
+    all_light = cat(seg_light, (0,), np.int64)
+    seg_feat = np.zeros((len(all_a), 8), np.float32)
+    seg_feat[:, 0:2] = 0.5 * (all_a + all_b)
+    seg_feat[:, 2:4] = unit
+    seg_feat[:, 4] = 0.5 * length
+    seg_feat[:, 5] = cat(seg_type, (0,), np.int8)
+    seg_feat[:, 6] = all_light
+    agent_frame = np.zeros((t_max, len(all_size), 8), np.float32)
+    agent_frame[..., 0:2] = all_xy.transpose(1, 0, 2)
+    agent_frame[..., 2] = np.cos(all_yaw).T
+    agent_frame[..., 3] = np.sin(all_yaw).T
+    agent_frame[..., 4] = np.linalg.norm(all_vel, axis=-1).T
+    agent_frame[..., 5] = all_size[:, 0]
+    agent_frame[..., 6] = all_size[:, 1]
+    agent_frame[..., 7] = all_valid.T
 
     return SceneBank(
         scene_ids=tuple(s.scene_id for s in scenes),
         num_steps=np.array([s.num_steps for s in scenes], np.int64),
-        agent_offset=agent_offset, agent_xy=cat(xy, (0, t_max, 2), np.float32),
-        agent_yaw=all_yaw, agent_vel=cat(vel, (0, t_max, 2), np.float32),
-        agent_valid=cat(valid, (0, t_max), np.bool_), agent_size=cat(size, (0, 2), np.float32),
+        agent_offset=agent_offset, agent_xy=all_xy, agent_yaw=all_yaw, agent_vel=all_vel,
+        agent_valid=all_valid, agent_size=all_size,
         agent_type=cat(types, (0,), np.int8), ego_agent=np.array(ego, np.int64),
         route_xy=route_xy, route_s=route_s, route_len=route_len,
         seg_offset=seg_offset, seg_a=all_a, seg_b=all_b, seg_type=cat(seg_type, (0,), np.int8),
-        seg_light=cat(seg_light, (0,), np.int64),
+        seg_light=all_light,
         light_states=(np.stack(light_rows) if light_rows else np.zeros((0, t_max), np.int8)),
         grid_origin=grid_origin, grid_shape=grid_shape, grid_map_offset=grid_map_offset,
         grid_map=cat(grid_maps, (0,), np.int64),
         cell_segments=cat(cells, (0, config.cell_segments), np.int32),
         cell_distance=cat(cell_dists, (0, config.cell_segments), np.float32), cell_m=config.cell_m,
-        seg_mid=(0.5 * (all_a + all_b)).astype(np.float32), seg_dir=unit.astype(np.float32),
-        seg_half=(0.5 * length).astype(np.float32), agent_cos=np.cos(all_yaw),
-        agent_sin=np.sin(all_yaw))
+        seg_dir=unit.astype(np.float32), seg_feat=seg_feat, agent_frame=agent_frame)
 
 
 def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

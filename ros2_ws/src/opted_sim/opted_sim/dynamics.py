@@ -133,14 +133,17 @@ def _inverse_one(xy, yaw, valid, v0, dt, wheelbase, min_a, max_a, max_steer, max
         dist2 = dx * dx + dy * dy
         # Arc through the next logged point (exact position) and arc reaching the next logged
         # heading (smooth): blending them damps position noise without letting errors build up.
-        if dist2 > 1e-6 and dx > 0.0:
+        dpsi = np.pi - np.mod(np.pi - (yaw[t + 1] - state[YAW]), 2.0 * np.pi)
+        ahead = dist2 > 1e-6 and dx > 0.0
+        if ahead:
             kappa_pos = 2.0 * dy / dist2
             theta = 2.0 * np.arctan2(dy, dx)
             s_needed = np.sqrt(dist2) if abs(theta) < 1e-6 else theta / kappa_pos
         else:
-            kappa_pos = last_kappa
-            s_needed = 0.0 if dx <= 0.0 else np.sqrt(dist2)
-        dpsi = np.pi - np.mod(np.pi - (yaw[t + 1] - state[YAW]), 2.0 * np.pi)
+            # The vehicle is past the next logged point (it cannot reverse): brake by the overshoot
+            # and steer by heading alone, so it falls back onto the log instead of turning away.
+            s_needed = -np.sqrt(dist2)
+            kappa_pos = 0.0
         s_log = 0.0
         if t + 2 < steps and valid[t + 2]:
             s_log = 0.5 * (np.hypot(xy[t + 2, 0] - xy[t + 1, 0], xy[t + 2, 1] - xy[t + 1, 1])
@@ -148,8 +151,12 @@ def _inverse_one(xy, yaw, valid, v0, dt, wheelbase, min_a, max_a, max_steer, max
         else:
             s_log = np.hypot(xy[t + 1, 0] - xy[t, 0], xy[t + 1, 1] - xy[t, 1])
         v_ref = s_log / dt
-        kappa_head = dpsi / s_needed if s_needed > 0.05 else last_kappa
-        kappa = position_gain * kappa_pos + (1.0 - position_gain) * kappa_head
+        s_arc = max(abs(s_needed), 0.5 * (state[SPEED] + s_log / dt) * dt)
+        kappa_head = dpsi / s_arc if s_arc > 0.05 else last_kappa
+        if ahead:
+            kappa = position_gain * kappa_pos + (1.0 - position_gain) * kappa_head
+        else:
+            kappa = kappa_head
         v = state[SPEED]
         s_ref = 0.5 * (v + v_ref) * dt
         accel = (v_ref - v) / dt + speed_gain * 2.0 * (s_needed - s_ref) / (dt * dt)

@@ -15,7 +15,12 @@ NJIT = dict(cache=True, fastmath=False, inline='always')
 @numba.njit(**NJIT)
 def box_corners(cx, cy, yaw, length, width, out):
     """Write the (4, 2) corners of a box into out."""
-    c, s = np.cos(yaw), np.sin(yaw)
+    box_corners_cs(cx, cy, np.cos(yaw), np.sin(yaw), length, width, out)
+
+
+@numba.njit(**NJIT)
+def box_corners_cs(cx, cy, c, s, length, width, out):
+    """box_corners with the heading given as its cosine and sine."""
     hl, hw = 0.5 * length, 0.5 * width
     for k, (lx, ly) in enumerate(((hl, hw), (hl, -hw), (-hl, -hw), (-hl, hw))):
         out[k, 0] = cx + c * lx - s * ly

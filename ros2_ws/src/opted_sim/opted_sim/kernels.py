@@ -10,12 +10,16 @@ import numba
 import numpy as np
 
 from opted_sim.geometry import (
-    box_corners, boxes_overlap, point_in_box, point_segment_distance, segment_touches_box,
+    box_corners_cs, boxes_overlap, point_in_box, point_segment_distance, segment_touches_box,
 )
 
 NONE, FRONT, REAR, LATERAL = 0, 1, 2, 3          # metrics.CollisionKind
 LANE, ROAD_EDGE = 1, 2                           # scenes.model.RoadType
 LIGHT_STOP, LIGHT_CAUTION = 1, 2                 # scenes.model.LightState
+
+# Columns of bank.agent_frame (T, A_tot, 8) and bank.seg_feat (G, 8), both float32.
+F_X, F_Y, F_COS, F_SIN, F_SPEED, F_LENGTH, F_WIDTH, F_VALID = range(8)
+G_MID_X, G_MID_Y, G_DIR_X, G_DIR_Y, G_HALF, G_TYPE, G_LIGHT = range(7)
 
 EGO_FEATURES = 9
 AGENT_FEATURES = 7
@@ -107,21 +111,22 @@ def project_on_route(route_xy, route_s, route_len, scene, x, y, hint, window):
 
 
 @numba.njit(cache=True)
-def classify_collision(ego_poly, agent_xy, agent_yaw, agent_valid, agent_size, agent_lo,
-                       agent_hi, ego_agent, t, ex, ey, radius, agent_scale, poly):
+def classify_collision(ego_poly, agent_frame, agent_lo, agent_hi, ego_agent, t, ex, ey, radius,
+                       agent_scale, poly):
     """Worst collision of the ego box this step: FRONT/LATERAL (at fault) over REAR over NONE.
 
     An actor touching the ego's front bumper (edge 0) is a front collision, else touching the
     rear bumper (edge 2) a rear one, else lateral (AlpaSim's rule)."""
     worst = NONE
+    frame = agent_frame[t]
     for j in range(agent_lo, agent_hi):
-        if j == ego_agent or not agent_valid[j, t]:
+        if j == ego_agent or frame[j, F_VALID] == 0.0:
             continue
-        dx, dy = agent_xy[j, t, 0] - ex, agent_xy[j, t, 1] - ey
+        dx, dy = frame[j, F_X] - ex, frame[j, F_Y] - ey
         if dx * dx + dy * dy > radius * radius:
             continue
-        box_corners(agent_xy[j, t, 0], agent_xy[j, t, 1], agent_yaw[j, t],
-                    agent_scale * agent_size[j, 0], agent_scale * agent_size[j, 1], poly)
+        box_corners_cs(frame[j, F_X], frame[j, F_Y], frame[j, F_COS], frame[j, F_SIN],
+                       agent_scale * frame[j, F_LENGTH], agent_scale * frame[j, F_WIDTH], poly)
         if not boxes_overlap(ego_poly, poly):
             continue
         if _edge_touches(poly, ego_poly, 0):
@@ -208,9 +213,7 @@ def lane_alignment(segs, segd, count, slack, seg_a, seg_b, seg_dir, seg_type, x,
 
 @numba.njit(cache=True)
 def write_observation(ego_obs, agent_obs, agent_mask, road_obs, road_type, road_mask,
-                      segs, count, seg_mid, seg_dir, seg_half, seg_type, seg_light, light_states,
-                      agent_xy, agent_cos, agent_sin, agent_vel, agent_valid, agent_size, agent_lo,
-                      agent_hi,
+                      segs, count, seg_feat, light_states, agent_frame, agent_lo, agent_hi,
                       ego_agent, t, rx, ry, yaw, speed, accel, steer, length, width, goal_x, goal_y,
                       collided, offroad, max_steer, agent_radius, scratch_d, scratch_j):
     """Egocentric, normalised observation at the rear axle (rx, ry, yaw), written in place."""
@@ -227,12 +230,14 @@ def write_observation(ego_obs, agent_obs, agent_mask, road_obs, road_type, road_
     ego_obs[8] = steer / max_steer
 
     # Partners: every valid agent within agent_radius, the nearest ones if there are too many.
+    # agent_frame[t] holds the scene's agents contiguously (one cache line each).
+    frame = agent_frame[t]
     n = 0
     r2 = agent_radius * agent_radius
     for j in range(agent_lo, agent_hi):
-        if j == ego_agent or not agent_valid[j, t]:
+        if j == ego_agent or frame[j, F_VALID] == 0.0:
             continue
-        dx, dy = agent_xy[j, t, 0] - rx, agent_xy[j, t, 1] - ry
+        dx, dy = frame[j, F_X] - rx, frame[j, F_Y] - ry
         d2 = dx * dx + dy * dy
         if d2 <= r2:
             scratch_d[n] = d2
@@ -240,9 +245,21 @@ def write_observation(ego_obs, agent_obs, agent_mask, road_obs, road_type, road_
             n += 1
     slots = agent_obs.shape[0]
     if n > slots:
-        order = np.argsort(scratch_d[:n])[:slots]
-        for k in range(slots):
-            scratch_j[k] = scratch_j[order[k]] if k < order.shape[0] else 0
+        # Keep the `slots` nearest (linear-time selection; slot order carries no meaning). The
+        # compaction reads index k before writing index m <= k, so it can work in place.
+        kth = np.partition(scratch_d[:n], slots - 1)[slots - 1]
+        ties = slots
+        for k in range(n):
+            if scratch_d[k] < kth:
+                ties -= 1
+        m = 0
+        for k in range(n):
+            d2 = scratch_d[k]
+            if d2 < kth or (d2 == kth and ties > 0):
+                if d2 == kth:
+                    ties -= 1
+                scratch_j[m] = scratch_j[k]
+                m += 1
         n = slots
     for k in range(slots):
         if k >= n:
@@ -250,15 +267,15 @@ def write_observation(ego_obs, agent_obs, agent_mask, road_obs, road_type, road_
             agent_obs[k, :] = 0.0
             continue
         j = scratch_j[k]
-        dx, dy = agent_xy[j, t, 0] - rx, agent_xy[j, t, 1] - ry
-        ac, as_ = agent_cos[j, t], agent_sin[j, t]
+        dx, dy = frame[j, F_X] - rx, frame[j, F_Y] - ry
+        ac, as_ = frame[j, F_COS], frame[j, F_SIN]
         agent_obs[k, 0] = (c * dx + s * dy) / POS_SCALE
         agent_obs[k, 1] = (-s * dx + c * dy) / POS_SCALE
-        agent_obs[k, 2] = agent_size[j, 1] / WIDTH_SCALE
-        agent_obs[k, 3] = agent_size[j, 0] / LENGTH_SCALE
+        agent_obs[k, 2] = frame[j, F_WIDTH] / WIDTH_SCALE
+        agent_obs[k, 3] = frame[j, F_LENGTH] / LENGTH_SCALE
         agent_obs[k, 4] = ac * c + as_ * s       # cos(agent yaw - ego yaw)
         agent_obs[k, 5] = as_ * c - ac * s       # sin(agent yaw - ego yaw)
-        agent_obs[k, 6] = np.sqrt(agent_vel[j, t, 0] ** 2 + agent_vel[j, t, 1] ** 2) / SPEED_SCALE
+        agent_obs[k, 6] = frame[j, F_SPEED] / SPEED_SCALE
         agent_mask[k] = True
 
     # Road segments: midpoint, half-length, direction, traffic-light state, type.
@@ -269,16 +286,17 @@ def write_observation(ego_obs, agent_obs, agent_mask, road_obs, road_type, road_
             road_type[k] = 0
             road_obs[k, :] = 0.0
             continue
-        mx, my = seg_mid[g, 0] - rx, seg_mid[g, 1] - ry
-        ux, uy = seg_dir[g, 0], seg_dir[g, 1]
+        feat = seg_feat[g]
+        mx, my = feat[G_MID_X] - rx, feat[G_MID_Y] - ry
+        ux, uy = feat[G_DIR_X], feat[G_DIR_Y]
         road_obs[k, 0] = (c * mx + s * my) / POS_SCALE
         road_obs[k, 1] = (-s * mx + c * my) / POS_SCALE
-        road_obs[k, 2] = seg_half[g] / LENGTH_SCALE
+        road_obs[k, 2] = feat[G_HALF] / LENGTH_SCALE
         road_obs[k, 3] = c * ux + s * uy
         road_obs[k, 4] = -s * ux + c * uy
-        light = seg_light[g]
+        light = int(feat[G_LIGHT])
         state = light_states[light, t] if light >= 0 else 0
         road_obs[k, 5] = 1.0 if state == LIGHT_STOP else 0.0
         road_obs[k, 6] = 1.0 if state == LIGHT_CAUTION else 0.0
-        road_type[k] = seg_type[g]
+        road_type[k] = int(feat[G_TYPE])
         road_mask[k] = True

@@ -69,3 +69,44 @@ def replay_report(sim: Simulator) -> ReplayReport:
         at_fault |= hit
         offroad |= off
     return ReplayReport(bank.scene_ids, ade, at_fault, offroad, first)
+
+
+def main(argv=None) -> int:
+    """`scripts/opted log-replay`: both replays on the shipped WOMD scenes, with the exceptions."""
+    import argparse
+    import json
+    from pathlib import Path
+
+    from opted_sim.bank import pack_scenes
+    from opted_sim.scenes.womd import load_womd_dir
+
+    repo = Path(__file__).resolve()
+    while not (repo / 'requirements.lock').exists() and repo != repo.parent:
+        repo = repo.parent
+    parser = argparse.ArgumentParser(
+        prog='opted log-replay',
+        description='Replay every real ego-episode through the simulator: inverse-dynamics '
+                    'actions (ADE to the log) and the log itself (collisions, off-road).')
+    parser.add_argument('--data', default=str(repo / 'data' / 'womd'), help='WOMD scene folder')
+    parser.add_argument('--ade-threshold', type=float, default=0.5, help='m')
+    args = parser.parse_args(argv)
+    bank = pack_scenes(load_womd_dir(args.data))
+    report = replay_report(Simulator(bank, bank.num_scenes))
+    summary = report.summary(args.ade_threshold)
+    print(f"{summary['episodes']} ego-episodes")
+    print(f"inverse replay: {100 * summary['inverse_ade_below_threshold']:.1f} % within "
+          f"{args.ade_threshold} m ADE (median {summary['inverse_ade_median_m']:.3f} m)")
+    print(f"log replay: {100 * summary['log_replay_clean']:.1f} % without at-fault collision or "
+          f"off-road ({summary['log_replay_at_fault']} at-fault, {summary['log_replay_offroad']} "
+          f"off-road)")
+    for i in np.argsort(-report.inverse_ade_m):
+        if report.inverse_ade_m[i] < args.ade_threshold:
+            break
+        print(f'  inverse ADE {report.inverse_ade_m[i]:7.2f} m  {report.scene_ids[i]}')
+    for i in np.nonzero(report.at_fault_collision | report.offroad)[0]:
+        kinds = [k for k, f in (('at-fault collision', report.at_fault_collision[i]),
+                                ('off-road', report.offroad[i])) if f]
+        print(f"  log replay {' + '.join(kinds)} from step {report.first_event_step[i]}: "
+              f"{report.scene_ids[i]}")
+    print(json.dumps(summary))
+    return 0

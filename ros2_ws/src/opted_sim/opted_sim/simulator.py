@@ -251,8 +251,8 @@ class Simulator:
                 b.agent_size, b.ego_agent, b.route_xy, b.route_s, b.route_len, b.seg_offset,
                 b.seg_a, b.seg_b, b.seg_type, b.seg_light, b.light_states, b.grid_origin,
                 b.grid_shape, b.grid_map_offset, b.grid_map, b.cell_segments, b.cell_m,
-                self.expert_actions, self.long_scene, b.cell_distance, b.seg_mid, b.seg_dir,
-                b.seg_half, b.agent_cos, b.agent_sin,
+                self.expert_actions, self.long_scene, b.cell_distance, b.seg_dir, b.seg_feat,
+                b.agent_frame,
                 st.scene, st.t, st.start, st.ego, st.route_k, st.rc, st.goal_step,
                 m.collision, m.offroad, m.route_distance, m.progress, m.rc_delta, m.lane_distance,
                 m.lane_heading_error, m.goal_reached, m.ego_centre,
@@ -269,7 +269,7 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scr
                      agent_size, ego_agent, route_xy, route_s, route_len, seg_offset, seg_a, seg_b,
                      seg_type, seg_light, light_states, grid_origin, grid_shape, grid_map_offset,
                      grid_map, cell_segments, cell_m, expert_actions, long_scene, cell_distance,
-                     seg_mid, seg_dir, seg_half, agent_cos, agent_sin,
+                     seg_dir, seg_feat, agent_frame,
                      scene, tt, start, ego, route_k, rc, goal_step,
                      m_collision, m_offroad, m_route_distance, m_progress, m_rc_delta,
                      m_lane_distance, m_lane_heading_error, m_goal_reached, m_ego_centre,
@@ -286,8 +286,8 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scr
     ego_poly = polys[0]
     box_corners(cx, cy, yaw, (1.0 - ego_shrink) * length, (1.0 - ego_shrink) * width, ego_poly)
     m_collision[i] = K.classify_collision(
-        ego_poly, agent_xy, agent_yaw, agent_valid, agent_size, agent_offset[sc],
-        agent_offset[sc + 1], j_ego, t, cx, cy, collision_radius, agent_scale, polys[1])
+        ego_poly, agent_frame, agent_offset[sc], agent_offset[sc + 1], j_ego, t, cx, cy,
+        collision_radius, agent_scale, polys[1])
     row = K.cell_list(grid_origin, grid_shape, grid_map_offset, grid_map, cell_m, sc, cx, cy)
     count = K.nearest_segments(seg_offset, seg_a, seg_b, cell_segments, cell_distance, row, sc,
                                cx, cy, segs, segd)
@@ -325,9 +325,7 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scr
         gx, gy = agent_xy[j_ego, g, 0], agent_xy[j_ego, g, 1]
 
     K.write_observation(o_ego[i], o_agents[i], o_agent_mask[i], o_roads[i], o_road_type[i],
-                        o_road_mask[i], segs, count, seg_mid, seg_dir, seg_half, seg_type, seg_light,
-                        light_states, agent_xy, agent_cos, agent_sin, agent_vel, agent_valid,
-                        agent_size,
+                        o_road_mask[i], segs, count, seg_feat, light_states, agent_frame,
                         agent_offset[sc], agent_offset[sc + 1], j_ego, t, x, y, yaw, ego[i, 3],
                         ego[i, 4], ego[i, 5], length, width, gx, gy, m_collision[i] != K.NONE,
                         m_offroad[i], max_steer, agent_radius, scratch_d, scratch_j)
@@ -360,7 +358,7 @@ def _step_kernel(actions, polys, segs, segd, scratch_d, scratch_j, *args):
     (num_steps, agent_offset, agent_xy, agent_yaw, agent_vel, agent_valid, agent_size, ego_agent,
      route_xy, route_s, route_len, seg_offset, seg_a, seg_b, seg_type, seg_light, light_states,
      grid_origin, grid_shape, grid_map_offset, grid_map, cell_segments, cell_m, expert_actions,
-     long_scene, cell_distance, seg_mid, seg_dir, seg_half, agent_cos, agent_sin,
+     long_scene, cell_distance, seg_dir, seg_feat, agent_frame,
      scene, tt, start, ego, route_k, rc, goal_step,
      m_collision, m_offroad, m_route_distance, m_progress, m_rc_delta, m_lane_distance,
      m_lane_heading_error, m_goal_reached, m_ego_centre,

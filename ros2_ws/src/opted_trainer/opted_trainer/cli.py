@@ -1,45 +1,52 @@
 """`scripts/opted`: the user-facing command line of OPTED-ROS.
 
-Each command lives in its own module and registers an `add_arguments(parser)` and a
-`run(args) -> int`; this file only dispatches, so `--help` works on every command.
+Every command is a `main(argv) -> int` with its own argparse (so `--help` works on each), named
+here by module path and imported only when run: `opted --help` stays instant.
 """
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
-from typing import Callable
 
+COMMANDS: dict[str, tuple[str, str]] = {
+    'demo': ('opted_trainer.ros.smoke_graph:main',
+             'the main job; for now the smoke graph (scene source, teacher label service and a '
+             'labelling client on one executor)'),
+    'log-replay': ('opted_sim.log_replay:main',
+                   'replay the real WOMD logs through the simulator and report the exceptions'),
+    'bench': ('opted_trainer.cli:bench', 'benchmarks: `opted bench <name> --help`'),
+}
 
-def _demo(parser: argparse.ArgumentParser) -> Callable[[argparse.Namespace], int]:
-    parser.add_argument('--steps', type=int, default=50, help='scene states to run (10 Hz)')
-    parser.add_argument('--speed', type=float, default=10.0, help='ego speed, m/s')
-
-    def run(args: argparse.Namespace) -> int:
-        from opted_trainer.ros import smoke_graph
-        return smoke_graph.main(['--steps', str(args.steps), '--speed', str(args.speed)])
-    return run
-
-
-COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], Callable]]] = {
-    'demo': ('run the main job: for now the smoke graph (scene source, teacher label service, '
-             'labelling client on one executor)', _demo),
+BENCHES: dict[str, tuple[str, str]] = {
+    'sim': ('opted_sim.bench_sim:main', 'simulator agent-steps/s, forks, vs highway-env'),
 }
 
 
-def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable]]:
-    parser = argparse.ArgumentParser(
-        prog='opted', description='OPTED-ROS: closed-loop post-training of driving policies.')
-    sub = parser.add_subparsers(dest='command', metavar='<command>', required=True)
-    runners = {}
-    for name, (help_text, register) in COMMANDS.items():
-        runners[name] = register(sub.add_parser(name, help=help_text, description=help_text))
-    return parser, runners
+def _load(target: str):
+    module, function = target.split(':')
+    return getattr(importlib.import_module(module), function)
+
+
+def _dispatch(prog: str, description: str, table: dict, argv: list[str]) -> int:
+    epilog = '\n'.join(f'  {name:12s} {text}' for name, (_, text) in table.items())
+    parser = argparse.ArgumentParser(prog=prog, description=description, epilog=epilog,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('command', choices=sorted(table), metavar='<command>',
+                        help='one of the commands below')
+    parser.add_argument('args', nargs=argparse.REMAINDER, help='arguments of the command')
+    args = parser.parse_args(argv)
+    return int(_load(table[args.command][0])(args.args) or 0)
+
+
+def bench(argv: list[str]) -> int:
+    return _dispatch('opted bench', 'Benchmarks; each prints readable lines and, last, one JSON '
+                     'object with its figures.', BENCHES, argv)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser, runners = build_parser()
-    args = parser.parse_args(argv)
-    return runners[args.command](args)
+    return _dispatch('opted', 'OPTED-ROS: closed-loop post-training of driving policies with a '
+                     'render-free teacher.', COMMANDS, sys.argv[1:] if argv is None else argv)
 
 
 if __name__ == '__main__':

@@ -105,8 +105,8 @@ def run(steps: int, speed: float) -> list[Labelled]:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--steps', type=int, default=20, help='scene states to publish (10 Hz)')
+    parser = argparse.ArgumentParser(prog='opted demo', description=__doc__.splitlines()[0])
+    parser.add_argument('--steps', type=int, default=50, help='scene states to publish (10 Hz)')
     parser.add_argument('--speed', type=float, default=10.0, help='ego speed, m/s')
     args = parser.parse_args(argv)
     results = run(args.steps, args.speed)
