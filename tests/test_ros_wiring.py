@@ -103,7 +103,9 @@ def test_label_server_entry_point_answers_across_processes(ros_context):
     try:
         node = Node('wiring_remote_client', context=ros_context)
         client = node.create_client(LabelState, '/teacher/label_state')
-        assert client.wait_for_service(timeout_sec=20.0), 'label_server process did not come up'
+        if not client.wait_for_service(timeout_sec=30.0):
+            proc.terminate()
+            pytest.fail('label_server process did not come up: ' + proc.communicate(timeout=10)[0].decode())
         executor = SingleThreadedExecutor(context=ros_context)
         executor.add_node(node)
         future = client.call_async(LabelState.Request(state=_scene_state(5.0, -1.0),
