@@ -122,3 +122,13 @@ def test_replaying_the_logs_through_the_simulator(all_scenes):
     assert report['episodes'] == len(all_scenes) >= 150
     assert report['inverse_ade_below_threshold'] >= 0.95, report
     assert report['log_replay_clean'] >= 0.95, report
+
+
+def test_held_out_split_is_fixed_and_disjoint():
+    from opted_sim.scenes.splits import womd_files, womd_split
+    train, test = womd_files(DATA, 'train'), womd_files(DATA, 'test')
+    assert set(train).isdisjoint(test) and len(train) + len(test) == len(list(DATA.glob('*.json.gz')))
+    assert 0.15 < len(test) / (len(train) + len(test)) < 0.45
+    assert all(womd_split('/elsewhere/' + name) == 'test' for name in test)   # by name only
+    with pytest.raises(ValueError, match='split must be one of'):
+        womd_files(DATA, 'validation')
