@@ -214,7 +214,12 @@ class Simulator:
             st.goal_step[envs] = self._initial_goal(scenes, steps)
         _refresh(envs, *self._kernel_args(), full_search=True, reset_rc=reset_episode)
 
-    def fork(self, rows: np.ndarray, num_envs: int | None = None) -> 'Simulator':
+    def refresh(self) -> None:
+        """Recompute measurements and observations of every env from its current state (e.g. after
+        restoring a saved SimState); idempotent for a state reached by stepping."""
+        _refresh(np.arange(self.num_envs), *self._kernel_args(), full_search=False, reset_rc=False)
+
+    def fork(self, rows: np.ndarray) -> 'Simulator':
         """A new simulator over the same bank whose envs copy `rows` of this one's state."""
         rows = np.asarray(rows, np.int64)
         child = Simulator.__new__(Simulator)

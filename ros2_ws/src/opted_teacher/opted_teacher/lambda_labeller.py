@@ -1,0 +1,121 @@
+"""Lambda, the labelling function of OPTED (Sec. III-C): place the frozen teacher at each student
+state in forked copies of the render-free simulator, let it drive K steps with its mean actions
+over the bicycle model and log-replayed traffic, and resample the rear-axle positions it drives
+through to the student's waypoint times, in the student's base_link frame at the state.
+
+Batched and deterministic. A teacher is anything with `act(sim) -> (mean, std)`, both (N, 2) in
+physical units (acceleration m/s^2, steering rad), read from the simulator's current state.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from opted_sim.simulator import Simulator
+from opted_teacher.labeller import LabelRequestError, validate_times
+from opted_teacher.policy import ACTION_SCALE
+from opted_teacher.ppo import obs_to_torch
+
+
+class Teacher(Protocol):
+    def act(self, sim: Simulator) -> tuple[np.ndarray, np.ndarray]:
+        ...
+
+
+class TorchTeacher:
+    """A trained teacher network as a Lambda teacher (mean actions; recurrent ones start fresh)."""
+
+    def __init__(self, model: torch.nn.Module):
+        self.model = model.eval()
+        self._state = None
+
+    def reset(self, batch: int):
+        self._state = self.model.initial_state(batch)
+
+    @torch.no_grad()
+    def act(self, sim: Simulator):
+        if self._state is not None and self._state[0].shape[0] != sim.num_envs:
+            self.reset(sim.num_envs)
+        mean, log_std, _, self._state = self.model(obs_to_torch(sim.obs), self._state)
+        scale = torch.tensor(ACTION_SCALE)
+        std = (log_std.exp() * scale).expand_as(mean)
+        return (mean * scale).double().numpy(), std.double().numpy()
+
+
+class LogReplayTeacher:
+    """Drives the recovered log actions of each scene at the env's current step (a reference
+    teacher for tests and for measuring the labelling path itself)."""
+
+    def act(self, sim: Simulator):
+        t = np.minimum(sim.state.t, sim.expert_actions.shape[1] - 1)
+        mean = sim.expert_actions[sim.state.scene, t]
+        return mean, np.full_like(mean, 1e-3)
+
+
+@dataclass(frozen=True)
+class Labels:
+    """waypoints: (B, H, 2) m in base_link at each state; valid: (B, H) bool (False beyond the
+    end of the scene log); action_mean, action_std: (B, 2) teacher action distribution at s_t;
+    rollout: (B, K + 1, 3) the teacher's rear-axle x, y, yaw in the scene frame."""
+
+    waypoints: np.ndarray
+    valid: np.ndarray
+    action_mean: np.ndarray
+    action_std: np.ndarray
+    rollout: np.ndarray
+
+
+class Lambda:
+    def __init__(self, sim: Simulator, teacher: Teacher, horizon_steps: int = 40):
+        self.base, self.teacher, self.horizon_steps = sim, teacher, horizon_steps
+        self.dt = sim.config.dt
+
+    @property
+    def max_horizon_s(self) -> float:
+        return self.horizon_steps * self.dt
+
+    def label(self, scenes: np.ndarray, steps: np.ndarray, ego: np.ndarray,
+              times: np.ndarray) -> Labels:
+        """scenes, steps: (B,) bank scene index and log step of each student state; ego: (B, 6)
+        dynamics state (rear axle); times: (H,) or (B, H) s after the state."""
+        scenes = np.asarray(scenes, np.int64)
+        batch = len(scenes)
+        times = np.broadcast_to(np.asarray(times, np.float64), (batch, np.shape(times)[-1]))
+        times = validate_times(times, self.max_horizon_s)
+        if np.any(scenes < 0) or np.any(scenes >= self.base.bank.num_scenes):
+            raise LabelRequestError('scenes: index outside the scene bank')
+        sim = self.base.fork(np.zeros(batch, np.int64))
+        sim.set_ego_state(np.arange(batch), scenes, steps, ego, reset_episode=True)
+        if hasattr(self.teacher, 'reset'):
+            self.teacher.reset(batch)
+        mean0, std0 = self.teacher.act(sim)
+        rollout = np.zeros((batch, self.horizon_steps + 1, 3))
+        rollout[:, 0] = sim.state.ego[:, :3]
+        reached = np.zeros((batch, self.horizon_steps + 1), bool)
+        reached[:, 0] = True
+        mean = mean0
+        for k in range(1, self.horizon_steps + 1):
+            before = sim.state.t.copy()
+            sim.step(mean)
+            rollout[:, k] = sim.state.ego[:, :3]
+            reached[:, k] = sim.state.t > before          # the log had a step left to drive
+            mean, _ = self.teacher.act(sim)
+        return Labels(*_resample(rollout, reached, times, self.dt), mean0, std0, rollout)
+
+
+def _resample(rollout, reached, times, dt):
+    """Positions at `times` (B, H) in base_link at rollout[:, 0], linear in time."""
+    x0, y0, yaw0 = rollout[:, 0, 0:1], rollout[:, 0, 1:2], rollout[:, 0, 2:3]
+    c, s = np.cos(yaw0), np.sin(yaw0)
+    dx, dy = rollout[:, :, 0] - x0, rollout[:, :, 1] - y0
+    local = np.stack([c * dx + s * dy, -s * dx + c * dy], -1)          # (B, K + 1, 2)
+    u = times / dt
+    lo = np.clip(np.floor(u).astype(np.int64), 0, rollout.shape[1] - 2)
+    w = (u - lo)[..., None]
+    rows = np.arange(len(times))[:, None]
+    points = (1 - w) * local[rows, lo] + w * local[rows, lo + 1]
+    valid = reached[rows, lo] & (reached[rows, lo + 1] | (w[..., 0] == 0))
+    return points, valid

@@ -1,0 +1,268 @@
+"""PPO for the teacher, readable in the order of the paper's recipe (cleanrl's structure, as a
+class instead of a script): collect a rollout from the batched simulator, compute GAE advantages
+(bootstrapping at truncation, never across a reset), then optimise the clipped surrogate with a
+clipped value loss and an entropy bonus over minibatches, logging approx-KL, clip fraction and
+explained variance.
+
+Runs are resumable: a checkpoint (atomic, loadable with weights_only=True) holds the model,
+optimiser, RNG states and simulator state at an iteration boundary, so a killed run continues
+exactly where the last checkpoint left it.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from opted_sim.simulator import SimState, Simulator
+from opted_teacher.policy import (
+    TeacherConfig, build_teacher, gaussian_entropy, gaussian_log_prob, save_teacher, to_physical,
+)
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    num_envs: int = field(default=256, metadata={'doc': 'parallel environments'})
+    rollout_steps: int = field(default=32, metadata={'doc': 'steps per env per iteration'})
+    gamma: float = field(default=0.98, metadata={'doc': 'discount (PufferDrive)'})
+    gae_lambda: float = field(default=0.95, metadata={'doc': 'GAE lambda'})
+    clip: float = field(default=0.2, metadata={'doc': 'ratio clip'})
+    value_clip: float = field(default=0.2, metadata={'doc': 'value clip (<= 0 disables)'})
+    value_coef: float = field(default=0.5, metadata={'doc': 'value loss weight'})
+    entropy_coef: float = field(default=0.001, metadata={'doc': 'entropy bonus weight'})
+    lr: float = field(default=3e-4, metadata={'doc': 'Adam learning rate'})
+    epochs: int = field(default=2, metadata={'doc': 'optimisation epochs per rollout'})
+    minibatches: int = field(default=4, metadata={'doc': 'minibatches per epoch'})
+    max_grad_norm: float = field(default=0.5, metadata={'doc': 'gradient clip'})
+    seed: int = field(default=0, metadata={'doc': 'seeds torch and numpy generators'})
+
+
+def gae(rewards, values, next_values, episode_end, gamma: float, lam: float):
+    """Generalised advantage estimates over a (T, N) rollout.
+
+    next_values[t] is V(s_{t+1}) of the same episode: for a truncated step it is the value of the
+    final observation (bootstrapped), for a terminated step 0. episode_end[t] stops the recursion
+    from flowing across a reset. Returns (advantages, returns), both (T, N).
+    """
+    steps = rewards.shape[0]
+    adv = torch.zeros_like(rewards)
+    last = torch.zeros_like(rewards[0])
+    for t in reversed(range(steps)):
+        delta = rewards[t] + gamma * next_values[t] - values[t]
+        last = delta + gamma * lam * (1.0 - episode_end[t]) * last
+        adv[t] = last
+    return adv, adv + values
+
+
+def obs_to_torch(obs) -> dict:
+    return {'ego': torch.from_numpy(obs.ego), 'agents': torch.from_numpy(obs.agents),
+            'agent_mask': torch.from_numpy(obs.agent_mask),
+            'roads': torch.from_numpy(obs.roads), 'road_type': torch.from_numpy(obs.road_type),
+            'road_mask': torch.from_numpy(obs.road_mask)}
+
+
+def _clone(obs: dict) -> dict:
+    return {k: v.clone() for k, v in obs.items()}
+
+
+class PPOTrainer:
+    """PPO on a Simulator whose envs are reset onto scenes drawn uniformly from its bank.
+
+    reward_fn maps Measurements -> (N,) rewards (opted_sim.rewards). Recurrent baselines keep
+    their state per env; it is reset with the episode.
+    """
+
+    def __init__(self, sim: Simulator, reward_fn: Callable, config: PPOConfig = PPOConfig(),
+                 teacher: TeacherConfig = TeacherConfig(), run_dir: str | os.PathLike | None = None):
+        if sim.num_envs != config.num_envs:
+            raise ValueError(f'simulator has {sim.num_envs} envs, PPOConfig.num_envs is '
+                             f'{config.num_envs}')
+        self.sim, self.reward_fn, self.config = sim, reward_fn, config
+        torch.manual_seed(config.seed)
+        self.rng = np.random.default_rng(config.seed)
+        self.model = build_teacher(teacher)
+        self.optimiser = torch.optim.Adam(self.model.parameters(), lr=config.lr, eps=1e-5)
+        self.iteration = 0
+        self.env_steps = 0
+        self.run_dir = Path(run_dir) if run_dir else None
+        self.episode_return = np.zeros(config.num_envs)
+        self.finished_returns: list[float] = []
+        self.sim.reset(self._draw(config.num_envs))
+        self.state = self.model.initial_state(config.num_envs)
+
+    def _draw(self, count: int) -> np.ndarray:
+        return self.rng.integers(0, self.sim.bank.num_scenes, count)
+
+    # ------------------------------------------------------------------------------ rollout
+    @torch.no_grad()
+    def collect(self):
+        c, n = self.config, self.config.num_envs
+        obs_buf, act_buf, logp_buf, val_buf, rew_buf, next_val_buf, end_buf, state_buf = \
+            [], [], [], [], [], [], [], []
+        obs = obs_to_torch(self.sim.obs)
+        for _ in range(c.rollout_steps):
+            self.model.update_normalisation(obs)
+            state_buf.append(self.state)
+            mean, log_std, value, next_state = self.model(obs, self.state)
+            action = mean + log_std.exp() * torch.randn_like(mean)
+            obs_buf.append(_clone(obs))
+            act_buf.append(action)
+            logp_buf.append(gaussian_log_prob(mean, log_std, action))
+            val_buf.append(value)
+            _, m, terminated, truncated = self.sim.step(to_physical(action).double().numpy())
+            reward = torch.from_numpy(self.reward_fn(m)).float()
+            next_obs = obs_to_torch(self.sim.obs)
+            # V(s_{t+1}) within the episode: the value of the final observation where truncated.
+            _, _, next_value, _ = self.model(next_obs, next_state)
+            next_value = next_value * torch.from_numpy(~terminated).float()
+            end = terminated | truncated
+            rew_buf.append(reward)
+            next_val_buf.append(next_value)
+            end_buf.append(torch.from_numpy(end).float())
+            self.episode_return += reward.numpy()
+            if end.any():
+                done = np.nonzero(end)[0]
+                self.finished_returns.extend(self.episode_return[done].tolist())
+                self.episode_return[done] = 0.0
+                self.sim.reset(self._draw(len(done)), envs=done)
+                next_obs = obs_to_torch(self.sim.obs)
+                next_state = self._reset_state(next_state, torch.from_numpy(end))
+            obs, self.state = next_obs, next_state
+        self.env_steps += c.rollout_steps * n
+        return obs_buf, act_buf, logp_buf, val_buf, rew_buf, next_val_buf, end_buf, state_buf
+
+    def _reset_state(self, state, end):
+        if state is None:
+            return None
+        fresh = self.model.initial_state(len(end))
+        keep = (~end).float()[:, None]
+        return tuple(s * keep + f * (1 - keep) for s, f in zip(state, fresh))
+
+    # ------------------------------------------------------------------------------ update
+    def update(self, rollout) -> dict:
+        c = self.config
+        obs_buf, act_buf, logp_buf, val_buf, rew_buf, next_val_buf, end_buf, state_buf = rollout
+        values = torch.stack(val_buf)
+        adv, returns = gae(torch.stack(rew_buf), values, torch.stack(next_val_buf),
+                           torch.stack(end_buf), c.gamma, c.gae_lambda)
+        steps, n = values.shape
+        recurrent = state_buf[0] is not None
+        flat = lambda x: x.reshape(steps * n, *x.shape[2:])  # noqa: E731
+        obs = {k: flat(torch.stack([o[k] for o in obs_buf])) for k in obs_buf[0]}
+        actions, old_logp = flat(torch.stack(act_buf)), flat(torch.stack(logp_buf))
+        old_values, adv, returns = flat(values), flat(adv), flat(returns)
+        if recurrent:
+            # Truncated BPTT of length one: each step restarts from its stored (detached) state.
+            states = tuple(flat(torch.stack([s[i] for s in state_buf])) for i in range(2))
+        stats = {'approx_kl': [], 'clipfrac': [], 'policy_loss': [], 'value_loss': [],
+                 'entropy': []}
+        size = steps * n
+        mb = size // c.minibatches
+        for _ in range(c.epochs):
+            order = torch.from_numpy(self.rng.permutation(size))
+            for start in range(0, size - mb + 1, mb):
+                idx = order[start:start + mb]
+                batch = {k: v[idx] for k, v in obs.items()}
+                state = tuple(s[idx] for s in states) if recurrent else None
+                mean, log_std, value, _ = self.model(batch, state)
+                logp = gaussian_log_prob(mean, log_std, actions[idx])
+                ratio = (logp - old_logp[idx]).exp()
+                a = adv[idx]
+                a = (a - a.mean()) / (a.std() + 1e-8)
+                policy_loss = torch.max(-a * ratio,
+                                        -a * ratio.clamp(1 - c.clip, 1 + c.clip)).mean()
+                if c.value_clip > 0:
+                    clipped = old_values[idx] + (value - old_values[idx]).clamp(-c.value_clip,
+                                                                                 c.value_clip)
+                    value_loss = 0.5 * torch.max((value - returns[idx]) ** 2,
+                                                 (clipped - returns[idx]) ** 2).mean()
+                else:
+                    value_loss = 0.5 * ((value - returns[idx]) ** 2).mean()
+                entropy = gaussian_entropy(log_std, len(idx)).mean()
+                loss = policy_loss + c.value_coef * value_loss - c.entropy_coef * entropy
+                self.optimiser.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.max_grad_norm)
+                self.optimiser.step()
+                with torch.no_grad():
+                    log_ratio = logp - old_logp[idx]
+                    stats['approx_kl'].append(((ratio - 1) - log_ratio).mean().item())
+                    stats['clipfrac'].append(((ratio - 1).abs() > c.clip).float().mean().item())
+                stats['policy_loss'].append(policy_loss.item())
+                stats['value_loss'].append(value_loss.item())
+                stats['entropy'].append(entropy.item())
+        var = returns.var()
+        out = {k: float(np.mean(v)) for k, v in stats.items()}
+        out['explained_variance'] = float(1 - (returns - old_values).var() / var) if var > 0 else 0.0
+        out['mean_reward'] = float(torch.stack(rew_buf).mean())
+        return out
+
+    def train_iteration(self) -> dict:
+        start = time.perf_counter()
+        stats = self.update(self.collect())
+        self.iteration += 1
+        recent = self.finished_returns[-200:]
+        stats.update(iteration=self.iteration, env_steps=self.env_steps,
+                     episode_return=float(np.mean(recent)) if recent else float('nan'),
+                     seconds=time.perf_counter() - start)
+        return stats
+
+    # ------------------------------------------------------------------------------ checkpoints
+    def checkpoint_payload(self) -> dict:
+        st = self.sim.state
+        return {
+            'ppo_config': dataclasses.asdict(self.config),
+            'optimiser': self.optimiser.state_dict(), 'iteration': self.iteration,
+            'env_steps': self.env_steps, 'torch_rng': torch.get_rng_state(),
+            'numpy_rng': _rng_to_tensors(self.rng),
+            'sim_state': {f.name: torch.from_numpy(np.ascontiguousarray(getattr(st, f.name)))
+                          for f in dataclasses.fields(SimState)},
+            'episode_return': torch.from_numpy(self.episode_return.copy()),
+            'recurrent_state': list(self.state) if self.state is not None else [],
+            'finished_returns': torch.tensor(self.finished_returns[-1000:], dtype=torch.float64),
+        }
+
+    def save(self, path):
+        save_teacher(path, self.model, self.checkpoint_payload())
+
+    def restore(self, path):
+        payload = torch.load(path, map_location='cpu', weights_only=True)
+        self.model.load_state_dict(payload['state_dict'])
+        self.optimiser.load_state_dict(payload['optimiser'])
+        self.iteration, self.env_steps = int(payload['iteration']), int(payload['env_steps'])
+        torch.set_rng_state(payload['torch_rng'])
+        self.rng = _rng_from_tensors(payload['numpy_rng'])
+        for name, value in payload['sim_state'].items():
+            getattr(self.sim.state, name)[...] = value.numpy()
+        self.sim.refresh()
+        self.episode_return = payload['episode_return'].numpy().copy()
+        self.state = tuple(payload['recurrent_state']) if payload['recurrent_state'] else None
+        self.finished_returns = payload['finished_returns'].tolist()
+
+
+def _rng_to_tensors(rng: np.random.Generator) -> dict:
+    # PCG64's state holds 128-bit integers: keep its repr (a plain string loads weights_only).
+    return {'raw': repr(rng.bit_generator.state)}
+
+
+def _rng_from_tensors(payload: dict) -> np.random.Generator:
+    import ast
+    rng = np.random.default_rng()
+    rng.bit_generator.state = ast.literal_eval(payload['raw'])
+    return rng
+
+
+def write_log_row(path: Path, row: dict):
+    new = not path.exists()
+    with open(path, 'a', newline='') as f:
+        writer = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)

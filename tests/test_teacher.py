@@ -1,0 +1,155 @@
+"""Teacher core: GAE, policies, PPO learning and resuming, and Lambda."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hand_scenes import scene_with
+
+from opted_sim.bank import pack_scenes
+from opted_sim.rewards import DenseRouteReward
+from opted_sim.scenes.model import AgentLogs
+from opted_sim.scenes.womd import load_womd_file
+from opted_sim.simulator import SimConfig, Simulator
+from opted_teacher.labeller import LabelRequestError
+from opted_teacher.lambda_labeller import Lambda, LogReplayTeacher, TorchTeacher
+from opted_teacher.policy import TeacherConfig, build_teacher, load_teacher
+from opted_teacher.ppo import PPOConfig, PPOTrainer, gae, obs_to_torch
+
+DATA = Path(__file__).resolve().parents[1] / 'data' / 'womd'
+
+
+def test_gae_matches_a_hand_computed_case():
+    # Two steps, one env; the episode is truncated after step 1 and bootstrapped with V = 4.
+    rewards = torch.tensor([[1.0], [2.0]])
+    values = torch.tensor([[0.5], [1.0]])
+    next_values = torch.tensor([[1.0], [4.0]])
+    end = torch.tensor([[0.0], [1.0]])
+    adv, ret = gae(rewards, values, next_values, end, gamma=0.9, lam=0.8)
+    d1 = 2.0 + 0.9 * 4.0 - 1.0                      # 4.6
+    d0 = 1.0 + 0.9 * 1.0 - 0.5                      # 1.4
+    assert adv[1, 0].item() == pytest.approx(d1)
+    assert adv[0, 0].item() == pytest.approx(d0 + 0.9 * 0.8 * d1)
+    assert ret[0, 0].item() == pytest.approx(d0 + 0.72 * d1 + 0.5)
+    # A reset stops the recursion: the step before an episode end sees nothing after it.
+    adv2, _ = gae(rewards, values, next_values, torch.tensor([[1.0], [1.0]]), 0.9, 0.8)
+    assert adv2[0, 0].item() == pytest.approx(d0)
+
+
+@pytest.mark.parametrize('kind', ['attention', 'puffer'])
+def test_policies_handle_empty_scenes_and_round_trip(tmp_path, kind):
+    model = build_teacher(TeacherConfig(kind=kind))
+    obs = {'ego': torch.randn(3, 9), 'agents': torch.randn(3, 5, 7),
+           'agent_mask': torch.tensor([[True] * 5, [False] * 5, [True, False, True, False, False]]),
+           'roads': torch.randn(3, 6, 7), 'road_type': torch.randint(0, 8, (3, 6)),
+           'road_mask': torch.zeros(3, 6, dtype=torch.bool)}
+    mean, log_std, value, state = model(obs, model.initial_state(3))
+    assert mean.shape == (3, 2) and value.shape == (3,) and torch.isfinite(mean).all()
+    path = tmp_path / 'teacher.pt'
+    from opted_teacher.policy import save_teacher
+    save_teacher(path, model)
+    loaded, payload = load_teacher(path)
+    again = loaded(obs, loaded.initial_state(3))
+    torch.testing.assert_close(again[0], mean)
+    (tmp_path / 'bad.pt').write_bytes(b'not a checkpoint')
+    with pytest.raises(ValueError, match='bad.pt'):
+        load_teacher(tmp_path / 'bad.pt')
+
+
+def _accelerating_scene():
+    """The log starts at rest and accelerates at 2 m/s^2 along a straight road."""
+    scene = scene_with([], ego_speed=0.0)
+    t = np.arange(scene.num_steps) * 0.1
+    a = scene.agents
+    xy = a.xy.copy()
+    vel = a.velocity.copy()
+    xy[0, :, 0] = t ** 2
+    vel[0, :, 0] = 2.0 * t
+    agents = AgentLogs(xy=xy, yaw=a.yaw, velocity=vel, valid=a.valid, length=a.length,
+                       width=a.width, height=a.height, types=a.types, ids=a.ids)
+    return type(scene)(scene_id='accelerate#0', source='test', origin=scene.origin,
+                       roads=scene.roads, agents=agents, lights=scene.lights, ego_index=0)
+
+
+def test_ppo_learns_to_drive_along_the_route():
+    torch.set_num_threads(1)
+    bank = pack_scenes([_accelerating_scene()])
+    sim = Simulator(bank, 16, SimConfig(max_agents=4, max_roads=8))
+    trainer = PPOTrainer(sim, DenseRouteReward(), PPOConfig(num_envs=16, rollout_steps=90,
+                                                            lr=3e-3, epochs=4, seed=1),
+                         TeacherConfig(width=32, heads=2))
+    returns = []
+    for _ in range(30):
+        trainer.train_iteration()
+        returns.append(np.mean(trainer.finished_returns[-16:]))   # one episode per env
+    # Standing still earns nothing; following the log earns the whole route (return ~1).
+    assert returns[0] < 0.3
+    assert max(returns[-5:]) > 0.7, returns
+
+
+def test_resumed_training_matches_uninterrupted_training(tmp_path):
+    torch.set_num_threads(1)
+    bank = pack_scenes([_accelerating_scene(), scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])
+    config = PPOConfig(num_envs=4, rollout_steps=16, minibatches=2, seed=3)
+    teacher = TeacherConfig(width=16, heads=2)
+
+    def fresh():
+        return PPOTrainer(Simulator(bank, 4, SimConfig(max_agents=4, max_roads=8)),
+                          DenseRouteReward(), config, teacher)
+    straight = fresh()
+    for _ in range(3):
+        straight.train_iteration()
+    interrupted = fresh()
+    interrupted.train_iteration()
+    interrupted.save(tmp_path / 'ckpt.pt')
+    resumed = fresh()
+    resumed.restore(tmp_path / 'ckpt.pt')
+    for _ in range(2):
+        resumed.train_iteration()
+    for a, b in zip(straight.model.state_dict().values(), resumed.model.state_dict().values()):
+        torch.testing.assert_close(a, b)
+    np.testing.assert_array_equal(straight.sim.state.ego, resumed.sim.state.ego)
+
+
+def test_lambda_with_a_log_replaying_teacher_returns_the_logged_future():
+    scenes = load_womd_file(DATA / 'tfrecord-00000-of-01000_4.json.gz')
+    bank = pack_scenes(scenes)
+    sim = Simulator(bank, 1)
+    labeller = Lambda(sim, LogReplayTeacher(), horizon_steps=40)
+    steps = np.array([5, 20, 60])
+    ego = sim.log_ego_state(np.zeros(3, np.int64), steps)
+    times = 0.5 * np.arange(1, 9)
+    labels = labeller.label(np.zeros(3, np.int64), steps, ego, times)
+    # Expected: the logged rear-axle positions 0.5..4 s later, in base_link at the state.
+    j = bank.ego_agent[0]
+    for b, t0 in enumerate(steps):
+        for h, dt in enumerate(times):
+            k = t0 + int(round(dt * 10))
+            if k >= bank.num_steps[0]:
+                assert not labels.valid[b, h]
+                continue
+            yaw = bank.agent_yaw[j, k]
+            rear = bank.agent_xy[j, k] - 1.425 * np.array([np.cos(yaw), np.sin(yaw)])
+            x0, y0, yaw0 = ego[b, :3]
+            d = rear - [x0, y0]
+            local = [np.cos(yaw0) * d[0] + np.sin(yaw0) * d[1],
+                     -np.sin(yaw0) * d[0] + np.cos(yaw0) * d[1]]
+            assert labels.valid[b, h]
+            np.testing.assert_allclose(labels.waypoints[b, h], local, atol=0.3)
+    assert labels.valid[0].all() and not labels.valid[2, -1]        # step 60 + 4 s > 9 s log
+    np.testing.assert_allclose(labels.action_mean, sim.expert_actions[0, steps])
+
+
+def test_lambda_is_deterministic_and_validates_requests():
+    bank = pack_scenes([scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])
+    sim = Simulator(bank, 1, SimConfig(max_agents=8, max_roads=16))
+    model = build_teacher(TeacherConfig(width=16, heads=2))
+    labeller = Lambda(sim, TorchTeacher(model), horizon_steps=20)
+    ego = sim.log_ego_state(np.zeros(2, np.int64), np.array([0, 10]))
+    first = labeller.label(np.zeros(2, np.int64), np.array([0, 10]), ego, [0.5, 1.0, 2.0])
+    second = labeller.label(np.zeros(2, np.int64), np.array([0, 10]), ego, [0.5, 1.0, 2.0])
+    np.testing.assert_array_equal(first.waypoints, second.waypoints)
+    with pytest.raises(LabelRequestError, match=r'\(0, 2.0\]'):
+        labeller.label(np.zeros(1, np.int64), np.array([0]), ego[:1], [1.0, 2.5])
+    with pytest.raises(LabelRequestError, match='scenes'):
+        labeller.label(np.array([3]), np.array([0]), ego[:1], [1.0])
