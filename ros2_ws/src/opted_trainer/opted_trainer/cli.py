@@ -15,6 +15,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
              'labelling client on one executor)'),
     'log-replay': ('opted_sim.log_replay:main',
                    'replay the real WOMD logs through the simulator and report the exceptions'),
+    'evaluate': ('opted_trainer.evaluate:main',
+                 'closed-loop metrics of a policy on a scene set (JSON + Markdown table)'),
     'bench': ('opted_trainer.cli:bench', 'benchmarks: `opted bench <name> --help`'),
 }
 

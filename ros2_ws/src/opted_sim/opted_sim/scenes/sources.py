@@ -1,0 +1,45 @@
+"""Named scene sets, so every command takes the same `--scenes` specification.
+
+  womd:train | womd:test | womd:all     the shipped real scenes (data/womd), by the fixed split
+  gen:<domain>:<count>[:<seed>]         a generated corpus (cached under the scene cache)
+
+Several sets join with '+', e.g. `gen:target:2000:1+womd:train`. Held-out generated scenes use a
+seed no training set uses (by convention seeds >= 1000 are evaluation seeds).
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from opted_sim.scenes.model import Scene
+from opted_sim.scenes.splits import womd_files
+from opted_sim.scenes.womd import load_womd_dir
+
+REPO = Path(__file__).resolve()
+while not (REPO / 'requirements.lock').exists() and REPO != REPO.parent:
+    REPO = REPO.parent
+WOMD_DIR = Path(os.environ.get('OPTED_WOMD_DIR', REPO / 'data' / 'womd'))
+
+
+def load_scene_set(spec: str, cache_dir: str | os.PathLike | None = None,
+                   progress: bool = False) -> list[Scene]:
+    scenes: list[Scene] = []
+    for part in spec.split('+'):
+        fields = part.strip().split(':')
+        if fields[0] == 'womd' and len(fields) == 2 and fields[1] in ('train', 'test', 'all'):
+            names = None if fields[1] == 'all' else womd_files(WOMD_DIR, fields[1])
+            scenes += load_womd_dir(WOMD_DIR, names=names)
+        elif fields[0] == 'gen' and len(fields) in (3, 4):
+            from opted_sim.scenes import generator, store
+            try:
+                count, seed = int(fields[2]), int(fields[3]) if len(fields) == 4 else 0
+            except ValueError:
+                raise ValueError(f"scene set '{part}': count and seed must be integers") from None
+            scenes += generator.generate_corpus(fields[1], count, seed,
+                                                cache_dir or store.default_cache_dir(), progress)
+        else:
+            raise ValueError(f"scene set '{part}': expected womd:train|test|all or "
+                             f"gen:<domain>:<count>[:<seed>]")
+    if not scenes:
+        raise ValueError(f"scene set '{spec}' is empty")
+    return scenes

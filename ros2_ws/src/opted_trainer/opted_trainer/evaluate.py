@@ -1,0 +1,59 @@
+"""`scripts/opted evaluate`: closed-loop metrics of a policy on a scene set, as JSON + Markdown.
+
+Policies: `teacher` (a checkpoint, driven with its mean actions), `log` (the recovered log
+actions: the human reference every metric is read against).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import torch
+
+from opted_sim import metrics
+from opted_sim.bank import pack_scenes
+from opted_sim.closed_loop import drive, evaluate
+from opted_sim.scenes.sources import load_scene_set
+from opted_sim.simulator import SimConfig
+
+
+def policy_from_args(args, sim_config_out: list):
+    from opted_teacher.lambda_labeller import LogReplayTeacher, TorchTeacher
+    if args.policy == 'log':
+        return LogReplayTeacher(), SimConfig()
+    from opted_teacher.policy import load_teacher
+    if not args.checkpoint:
+        raise SystemExit('evaluate: --policy teacher needs --checkpoint')
+    model, payload = load_teacher(args.checkpoint)
+    sim = payload.get('sim_config', {})
+    return TorchTeacher(model), SimConfig(max_agents=int(sim.get('max_agents', 63)),
+                                          max_roads=int(sim.get('max_roads', 200)))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog='opted evaluate', description=__doc__.splitlines()[0])
+    parser.add_argument('--policy', choices=('teacher', 'log'), required=True)
+    parser.add_argument('--checkpoint', help='teacher checkpoint (.pt)')
+    parser.add_argument('--scenes', default='womd:test', help='scene set (see scenes/sources.py)')
+    parser.add_argument('--name', default=None, help='row name in the table')
+    parser.add_argument('--out', type=Path, default=None, help='write <out>.json and <out>.md')
+    args = parser.parse_args(argv)
+    torch.set_num_threads(2)
+    policy, sim_config = policy_from_args(args, [])
+    scenes = load_scene_set(args.scenes)
+    bank = pack_scenes(scenes)
+    start = time.perf_counter()
+    result = evaluate(drive(bank, policy, sim_config))
+    result['wall_s'] = time.perf_counter() - start
+    name = args.name or (Path(args.checkpoint).stem if args.checkpoint else args.policy)
+    table = metrics.markdown_table({name: {k: {'mean': v} for k, v in result.items()
+                                           if isinstance(v, (int, float))}})
+    print(f'{len(scenes)} episodes of {args.scenes}')
+    print(table)
+    if args.out:
+        metrics.write_json(args.out.with_suffix('.json'), {'policy': name, 'scenes': args.scenes,
+                                                            'metrics': result})
+        metrics.write_text_atomic(args.out.with_suffix('.md'), table)
+        print(f'wrote {args.out.with_suffix(".json")} and .md')
+    return 0
