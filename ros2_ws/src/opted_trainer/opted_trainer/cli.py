@@ -15,6 +15,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
              'labelling client on one executor)'),
     'log-replay': ('opted_sim.log_replay:main',
                    'replay the real WOMD logs through the simulator and report the exceptions'),
+    'train-teacher': ('opted_teacher.train:main',
+                      'PPO training of the privileged teacher (resumable run folder)'),
     'evaluate': ('opted_trainer.evaluate:main',
                  'closed-loop metrics of a policy on a scene set (JSON + Markdown table)'),
     'bench': ('opted_trainer.cli:bench', 'benchmarks: `opted bench <name> --help`'),
@@ -22,6 +24,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 BENCHES: dict[str, tuple[str, str]] = {
     'sim': ('opted_sim.bench_sim:main', 'simulator agent-steps/s, forks, vs highway-env'),
+    'mpc': ('opted_sim.control.bench_mpc:main', 'MPC solve time per step, per solver'),
+    'ppo': ('opted_teacher.bench:ppo', 'end-to-end PPO environment steps/s'),
+    'label': ('opted_teacher.bench:label', 'Lambda labels/s at K = 40'),
 }
 
 

@@ -1,0 +1,139 @@
+"""`scripts/opted train-teacher`: PPO training of a teacher, resumable, with logs and curves.
+
+A run folder holds: args.json (the run's settings; a resumed run must match them), checkpoint.pt
+(latest full state, atomic), log.csv (one row per iteration), curve.png, and teacher.pt (the
+model alone, what evaluation and Lambda load). Re-running the same command resumes.
+Fine-tuning starts a new run from another run's teacher.pt with --init-from.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from opted_sim.bank import pack_scenes
+from opted_sim.rewards import DenseRouteReward, SparseGoalReward
+from opted_sim.scenes.sources import load_scene_set
+from opted_sim.simulator import SimConfig, Simulator
+from opted_teacher.policy import TeacherConfig, load_teacher, save_teacher
+from opted_teacher.ppo import PPOConfig, PPOTrainer, write_log_row
+
+SETTINGS = ('scenes', 'kind', 'reward', 'num_envs', 'rollout_steps', 'max_agents', 'max_roads',
+            'width', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed', 'init_from')
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog='opted train-teacher', description=__doc__.splitlines()[0])
+    p.add_argument('--run-dir', type=Path, required=True, help='run folder (resumes if present)')
+    p.add_argument('--scenes', default='gen:pretrain:10000', help='training scene set')
+    p.add_argument('--kind', choices=('attention', 'puffer'), default='attention')
+    p.add_argument('--reward', choices=('dense', 'sparse'), default='dense',
+                   help='Eq. (1) or the PufferDrive goal reward')
+    p.add_argument('--iterations', type=int, required=True, help='total PPO iterations of the run')
+    p.add_argument('--num-envs', type=int, default=256)
+    p.add_argument('--rollout-steps', type=int, default=32)
+    p.add_argument('--max-agents', type=int, default=32, help='partner tokens observed')
+    p.add_argument('--max-roads', type=int, default=64, help='road-segment tokens observed')
+    p.add_argument('--width', type=int, default=64)
+    p.add_argument('--lr', type=float, default=3e-4)
+    p.add_argument('--epochs', type=int, default=2)
+    p.add_argument('--minibatches', type=int, default=4)
+    p.add_argument('--entropy-coef', type=float, default=0.001)
+    p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--init-from', default='', help='teacher.pt to fine-tune from')
+    p.add_argument('--checkpoint-every', type=int, default=10, help='iterations')
+    p.add_argument('--threads', type=int, default=2, help='torch threads')
+    return p
+
+
+def plot_curve(log_path: Path, png: Path):
+    import csv
+
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    rows = list(csv.DictReader(open(log_path)))
+    if not rows:
+        return
+    steps = [float(r['env_steps']) for r in rows]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.5))
+    for ax, key in zip(axes, ('episode_return', 'mean_reward', 'approx_kl')):
+        ax.plot(steps, [float(r[key]) for r in rows])
+        ax.set_xlabel('environment steps')
+        ax.set_title(key)
+    fig.tight_layout()
+    tmp = png.with_suffix('.tmp.png')
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(png)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    torch.set_num_threads(args.threads)
+    run = args.run_dir
+    run.mkdir(parents=True, exist_ok=True)
+    settings = {k: getattr(args, k) for k in SETTINGS}
+    settings_path = run / 'args.json'
+    if settings_path.exists():
+        before = json.loads(settings_path.read_text())
+        for key, value in settings.items():
+            if before.get(key) != value:
+                print(f"train-teacher: {run} was started with {key}={before.get(key)!r}, not "
+                      f"{value!r}; use another --run-dir", file=sys.stderr)
+                return 2
+    else:
+        settings_path.write_text(json.dumps(settings, indent=1))
+
+    scenes = load_scene_set(args.scenes, progress=True)
+    bank = pack_scenes(scenes)
+    sim_config = SimConfig(max_agents=args.max_agents, max_roads=args.max_roads)
+    sim = Simulator(bank, args.num_envs, sim_config)
+    reward = DenseRouteReward() if args.reward == 'dense' else SparseGoalReward()
+    trainer = PPOTrainer(sim, reward, PPOConfig(
+        num_envs=args.num_envs, rollout_steps=args.rollout_steps, lr=args.lr, epochs=args.epochs,
+        minibatches=args.minibatches, entropy_coef=args.entropy_coef, seed=args.seed),
+        TeacherConfig(kind=args.kind, width=args.width))
+    checkpoint = run / 'checkpoint.pt'
+    if checkpoint.exists():
+        trainer.restore(checkpoint)
+        print(f'resumed {run} at iteration {trainer.iteration} ({trainer.env_steps:,} env steps)')
+    elif args.init_from:
+        model, _ = load_teacher(args.init_from)
+        if dataclasses.asdict(model.config) != dataclasses.asdict(trainer.model.config):
+            print(f'train-teacher: {args.init_from} has another network config', file=sys.stderr)
+            return 2
+        trainer.model.load_state_dict(model.state_dict())
+    extra = {'sim_config': {'max_agents': args.max_agents, 'max_roads': args.max_roads},
+             'trained_on': args.scenes, 'reward': args.reward}
+    from tqdm import tqdm
+    bar = tqdm(total=args.iterations, initial=trainer.iteration, unit='it', desc='ppo')
+    started = time.perf_counter()
+    steps_at_start = trainer.env_steps
+    while trainer.iteration < args.iterations:
+        stats = trainer.train_iteration()
+        write_log_row(run / 'log.csv', stats)
+        bar.update(1)
+        bar.set_postfix(ret=f"{stats['episode_return']:.3f}", kl=f"{stats['approx_kl']:.4f}")
+        last = trainer.iteration == args.iterations
+        if trainer.iteration % args.checkpoint_every == 0 or last:
+            trainer.save(checkpoint)
+            save_teacher(run / 'teacher.pt', trainer.model,
+                         {**extra, 'env_steps': trainer.env_steps, 'iteration': trainer.iteration})
+            plot_curve(run / 'log.csv', run / 'curve.png')
+    bar.close()
+    wall = time.perf_counter() - started
+    rate = (trainer.env_steps - steps_at_start) / max(wall, 1e-9)
+    print(f'{trainer.iteration} iterations, {trainer.env_steps:,} env steps; this session '
+          f'{wall:.0f} s at {rate:,.0f} env steps/s; teacher: {run / "teacher.pt"}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
