@@ -12,8 +12,11 @@
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>nav_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
-    <exec_depend>opted_interfaces</exec_depend>
-    <exec_depend>opted_sim</exec_depend>
+  <exec_depend>opted_interfaces</exec_depend>
+  <exec_depend>opted_sim</exec_depend>
+
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-torch</exec_depend>
 
   <export>
     <build_type>ament_python</build_type>

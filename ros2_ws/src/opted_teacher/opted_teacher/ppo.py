@@ -104,8 +104,8 @@ class PPOTrainer:
     @torch.no_grad()
     def collect(self):
         c, n = self.config, self.config.num_envs
-        obs_buf, act_buf, logp_buf, val_buf, rew_buf, next_val_buf, end_buf, state_buf = \
-            [], [], [], [], [], [], [], []
+        obs_buf, act_buf, logp_buf, val_buf, rew_buf, end_buf, state_buf = [], [], [], [], [], [], []
+        final_values = []       # per step: V(final observation) of the envs truncated there, else 0
         obs = obs_to_torch(self.sim.obs)
         for _ in range(c.rollout_steps):
             self.model.update_normalisation(obs)
@@ -118,23 +118,31 @@ class PPOTrainer:
             val_buf.append(value)
             _, m, terminated, truncated = self.sim.step(to_physical(action).double().numpy())
             reward = torch.from_numpy(self.reward_fn(m)).float()
-            next_obs = obs_to_torch(self.sim.obs)
-            # V(s_{t+1}) within the episode: the value of the final observation where truncated.
-            _, _, next_value, _ = self.model(next_obs, next_state)
-            next_value = next_value * torch.from_numpy(~terminated).float()
             end = terminated | truncated
+            final = torch.zeros(n)
+            if truncated.any():
+                # Bootstrap a time-limit cut with the value of the observation it cut at.
+                rows = np.nonzero(truncated)[0]
+                final_obs = {k: v[rows] for k, v in obs_to_torch(self.sim.obs).items()}
+                final_state = None if next_state is None else tuple(s[rows] for s in next_state)
+                final[rows] = self.model(final_obs, final_state)[2]
             rew_buf.append(reward)
-            next_val_buf.append(next_value)
             end_buf.append(torch.from_numpy(end).float())
+            final_values.append(final)
             self.episode_return += reward.numpy()
             if end.any():
                 done = np.nonzero(end)[0]
                 self.finished_returns.extend(self.episode_return[done].tolist())
                 self.episode_return[done] = 0.0
                 self.sim.reset(self._draw(len(done)), envs=done)
-                next_obs = obs_to_torch(self.sim.obs)
                 next_state = self._reset_state(next_state, torch.from_numpy(end))
-            obs, self.state = next_obs, next_state
+            obs, self.state = obs_to_torch(self.sim.obs), next_state
+        last_value = self.model(obs, self.state)[2]
+        # V(s_{t+1}) of the same episode: the next step's value where the episode goes on, the
+        # truncation bootstrap where it was cut, 0 where it terminated.
+        ends = torch.stack(end_buf)
+        following = torch.stack(val_buf[1:] + [last_value])
+        next_val_buf = list(following * (1 - ends) + torch.stack(final_values))
         self.env_steps += c.rollout_steps * n
         return obs_buf, act_buf, logp_buf, val_buf, rew_buf, next_val_buf, end_buf, state_buf
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from opted_sim.bank import pack_scenes
+from opted_sim.bank import BankConfig, pack_scenes
 from opted_sim.rewards import DenseRouteReward, SparseGoalReward
 from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig, Simulator
@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--max-roads', type=int, default=64, help='road-segment tokens observed')
     p.add_argument('--width', type=int, default=64)
     p.add_argument('--lr', type=float, default=3e-4)
-    p.add_argument('--epochs', type=int, default=2)
+    p.add_argument('--epochs', type=int, default=1, help='PufferDrive uses one')
     p.add_argument('--minibatches', type=int, default=4)
     p.add_argument('--entropy-coef', type=float, default=0.001)
     p.add_argument('--seed', type=int, default=0)
@@ -92,7 +92,8 @@ def main(argv=None) -> int:
         settings_path.write_text(json.dumps(settings, indent=1))
 
     scenes = load_scene_set(args.scenes, progress=True)
-    bank = pack_scenes(scenes)
+    # Cell lists only as long as the observation needs: memory scales with them.
+    bank = pack_scenes(scenes, BankConfig(cell_segments=max(args.max_roads, 16)))
     sim_config = SimConfig(max_agents=args.max_agents, max_roads=args.max_roads)
     sim = Simulator(bank, args.num_envs, sim_config)
     reward = DenseRouteReward() if args.reward == 'dense' else SparseGoalReward()

@@ -13,6 +13,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'demo': ('opted_trainer.ros.smoke_graph:main',
              'the main job; for now the smoke graph (scene source, teacher label service and a '
              'labelling client on one executor)'),
+    'generate': ('opted_sim.scenes.generator:main',
+                 'generate a procedural scene corpus into the scene cache'),
     'log-replay': ('opted_sim.log_replay:main',
                    'replay the real WOMD logs through the simulator and report the exceptions'),
     'train-teacher': ('opted_teacher.train:main',
