@@ -300,3 +300,20 @@ def test_latency_summary_in_milliseconds():
 def test_config_rejects_nonsense():
     with pytest.raises(ValueError, match='progress_saturation'):
         MetricsConfig(progress_saturation=0.0)
+
+
+def test_jerk_smoothing_suppresses_position_noise_but_keeps_cubic_motion():
+    t = np.arange(91) * 0.1
+    clean = np.stack([10.0 * t, np.zeros_like(t)], -1)[None]
+    noisy = clean + np.random.default_rng(0).normal(0.0, 0.01, clean.shape)   # 1 cm
+    yaw, valid = np.zeros((1, 91)), np.ones((1, 91), bool)
+    raw = MetricsConfig(jerk_smoothing_steps=1)
+    smooth = MetricsConfig()
+    w_raw = jerk_wasserstein(noisy, yaw, valid, clean, yaw, valid, raw)['jerk_w1_lon_mps3']
+    w_smooth = jerk_wasserstein(noisy, yaw, valid, clean, yaw, valid, smooth)['jerk_w1_lon_mps3']
+    assert w_raw > 10.0 and w_smooth < 0.2 * w_raw
+    cubic = np.stack([t ** 3 / 3.0, np.zeros_like(t)], -1)[None]      # jerk exactly 2 m/s^3
+    lon, _, ok = body_jerk(cubic, yaw, valid, 0.1, smooth.jerk_smoothing_steps)
+    np.testing.assert_allclose(lon[ok], 2.0, atol=1e-6)
+    with pytest.raises(ValueError, match='jerk_smoothing_steps'):
+        MetricsConfig(jerk_smoothing_steps=4)

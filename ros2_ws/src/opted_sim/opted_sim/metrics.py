@@ -79,6 +79,10 @@ class MetricsConfig:
         'doc': 's, waypoints up to this time after the plan enter the ADE'})
     dt_s: float = field(default=0.1, metadata={
         'doc': 's, recording period of trajectories and logs (10 Hz)'})
+    jerk_smoothing_steps: int = field(default=11, metadata={
+        'doc': 'odd Savitzky-Golay window (steps, cubic) applied to positions before the jerk is '
+               'differenced, identically for policy and human; 1 disables. Logged positions '
+               'carry cm-level noise that a third difference at 10 Hz multiplies by 1000'})
 
     def __post_init__(self):
         for name in ('corridor_m', 'progress_saturation', 'ade_horizon_s', 'dt_s'):
@@ -87,6 +91,9 @@ class MetricsConfig:
                 raise ValueError(f'MetricsConfig.{name} must be positive, got {value}')
         if self.min_path_length_m < 0.0:
             raise ValueError('MetricsConfig.min_path_length_m must be >= 0')
+        if self.jerk_smoothing_steps < 1 or self.jerk_smoothing_steps % 2 == 0 or \
+                self.jerk_smoothing_steps == 3:
+            raise ValueError('MetricsConfig.jerk_smoothing_steps must be 1 or an odd number >= 5')
 
 
 @dataclass(frozen=True, eq=False)
@@ -374,8 +381,8 @@ def ade(pred_xy: np.ndarray, pred_times: np.ndarray, log_future_xy: np.ndarray,
     return np.where(count > 0, total / np.maximum(count, 1), np.nan)
 
 
-def body_jerk(xy: np.ndarray, yaw: np.ndarray, valid: np.ndarray,
-              dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def body_jerk(xy: np.ndarray, yaw: np.ndarray, valid: np.ndarray, dt: float,
+              smoothing_steps: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Longitudinal and lateral jerk in the body frame from 10 Hz positions and headings.
 
     xy: (N, T, 2) m; yaw: (N, T) rad; valid: (N, T) bool. Scheme: the world-frame acceleration
@@ -385,11 +392,19 @@ def body_jerk(xy: np.ndarray, yaw: np.ndarray, valid: np.ndarray,
     logs (large at low speed) leaks into the result far less than a speed/yaw-rate scheme would
     let it; the body-frame derivative makes a steady turn jerk-free, as a passenger feels it.
     The scheme is exact for cubic motion (constant jerk). Samples need p[k-1..k+2] all valid.
+    With smoothing_steps > 1 the positions first pass a cubic Savitzky-Golay filter of that
+    window (cubics pass unchanged), and samples need their whole window valid.
     Returns lon, lat: (N, T - 3) float64, m/s^3, and their validity (N, T - 3) bool.
     """
     xy = np.asarray(xy, np.float64)
     yaw = np.asarray(yaw, np.float64)
     valid = np.asarray(valid, bool)
+    if smoothing_steps > 1 and xy.shape[1] >= smoothing_steps:
+        from scipy.ndimage import minimum_filter1d
+        from scipy.signal import savgol_filter
+        xy = savgol_filter(xy, smoothing_steps, 3, axis=1, mode='interp')
+        valid = minimum_filter1d(valid.astype(np.uint8), smoothing_steps, axis=1,
+                                 mode='constant', cval=1).astype(bool)
     accel = (xy[:, 2:] - 2.0 * xy[:, 1:-1] + xy[:, :-2]) / dt**2
     cos, sin = np.cos(yaw[:, 1:-1]), np.sin(yaw[:, 1:-1])
     accel_lon = cos * accel[..., 0] + sin * accel[..., 1]
@@ -408,8 +423,9 @@ def jerk_wasserstein(policy_xy: np.ndarray, policy_yaw: np.ndarray, policy_valid
     Jerk from `body_jerk`, pooled over all valid samples of all episodes, per axis.
     Returns {'jerk_w1_lon_mps3': ..., 'jerk_w1_lat_mps3': ...}.
     """
-    policy = body_jerk(policy_xy, policy_yaw, policy_valid, config.dt_s)
-    human = body_jerk(human_xy, human_yaw, human_valid, config.dt_s)
+    policy = body_jerk(policy_xy, policy_yaw, policy_valid, config.dt_s,
+                       config.jerk_smoothing_steps)
+    human = body_jerk(human_xy, human_yaw, human_valid, config.dt_s, config.jerk_smoothing_steps)
     if not policy[2].any() or not human[2].any():
         raise ValueError('jerk needs four consecutive valid steps in both the policy and the '
                          'human trajectories')
