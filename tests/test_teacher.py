@@ -153,3 +153,16 @@ def test_lambda_is_deterministic_and_validates_requests():
         labeller.label(np.zeros(1, np.int64), np.array([0]), ego[:1], [1.0, 2.5])
     with pytest.raises(LabelRequestError, match='scenes'):
         labeller.label(np.array([3]), np.array([0]), ego[:1], [1.0])
+
+
+def test_behaviour_cloning_warm_start_fits_the_logged_actions():
+    from opted_teacher.bc_init import behaviour_clone, logged_dataset
+    torch.manual_seed(0)
+    bank = pack_scenes([_accelerating_scene(), scene_with([])])
+    sim = Simulator(bank, 2, SimConfig(max_agents=4, max_roads=8))
+    obs, actions = logged_dataset(sim, stride=2)
+    assert len(actions) == 2 * 45
+    np.testing.assert_allclose(actions[:2, 0].numpy(), [0.5, 0.0], atol=0.05)  # 2 m/s^2 / 4
+    model = build_teacher(TeacherConfig(width=16, heads=2))
+    losses = behaviour_clone(model, obs, actions, epochs=40, batch=32)
+    assert losses[-1] < 0.1 * losses[0]

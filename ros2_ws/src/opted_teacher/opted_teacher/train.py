@@ -25,7 +25,8 @@ from opted_teacher.policy import TeacherConfig, load_teacher, save_teacher
 from opted_teacher.ppo import PPOConfig, PPOTrainer, write_log_row
 
 SETTINGS = ('scenes', 'kind', 'reward', 'num_envs', 'rollout_steps', 'max_agents', 'max_roads',
-            'width', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed', 'init_from')
+            'width', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed', 'init_from',
+            'bc_init_epochs')
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--entropy-coef', type=float, default=0.001)
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--init-from', default='', help='teacher.pt to fine-tune from')
+    p.add_argument('--bc-init-epochs', type=int, default=0,
+                   help='warm start: epochs of behaviour cloning on the logs before PPO '
+                        '(a CPU-budget deviation from the paper; 0 = PPO from scratch)')
     p.add_argument('--checkpoint-every', type=int, default=10, help='iterations')
     p.add_argument('--threads', type=int, default=2, help='torch threads')
     return p
@@ -111,6 +115,14 @@ def main(argv=None) -> int:
             print(f'train-teacher: {args.init_from} has another network config', file=sys.stderr)
             return 2
         trainer.model.load_state_dict(model.state_dict())
+    elif args.bc_init_epochs:
+        from opted_teacher.bc_init import behaviour_clone, logged_dataset
+        obs, actions = logged_dataset(sim)
+        losses = behaviour_clone(trainer.model, obs, actions, args.bc_init_epochs, seed=args.seed)
+        print(f'behaviour cloning on {len(actions):,} logged states: loss per epoch '
+              + ', '.join(f'{x:.4f}' for x in losses))
+        del obs, actions
+        sim.reset(trainer._draw(args.num_envs))
     extra = {'sim_config': {'max_agents': args.max_agents, 'max_roads': args.max_roads},
              'trained_on': args.scenes, 'reward': args.reward}
     from tqdm import tqdm
