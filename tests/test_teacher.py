@@ -166,3 +166,20 @@ def test_behaviour_cloning_warm_start_fits_the_logged_actions():
     model = build_teacher(TeacherConfig(width=16, heads=2))
     losses = behaviour_clone(model, obs, actions, epochs=40, batch=32)
     assert losses[-1] < 0.1 * losses[0]
+
+
+def test_plan_following_teacher_tracks_the_log_through_the_mpc():
+    from opted_sim.closed_loop import drive, evaluate
+    from opted_teacher.plan_following import PlanFollowingTeacher
+    bank = pack_scenes([scene_with([]), _accelerating_scene()])
+    config = SimConfig(max_agents=4, max_roads=8)
+    policy = PlanFollowingTeacher(Lambda(Simulator(bank, 1, config), LogReplayTeacher(), 40))
+    driven = drive(bank, policy, config)
+    result = evaluate(driven)
+    assert result['scene_score'] == 1.0 and result['offroad_rate'] == 0.0
+    assert policy.fallbacks == 0
+    err = np.linalg.norm(driven.batch.ego_xy - driven.batch.log_xy, axis=-1)
+    assert err[0][driven.batch.alive[0]].max() < 0.05            # constant speed: on the log
+    # Accelerating at 2 m/s^2: AlpaSim's cost (tracking only from 1 s, acceleration penalised)
+    # front-loads the acceleration and, re-planned every step, runs ahead of the plan.
+    assert err[1, 30] < 2.0 and err[1, -1] > err[1, 30]

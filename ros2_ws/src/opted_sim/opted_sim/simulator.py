@@ -212,12 +212,12 @@ class Simulator:
         if reset_episode:
             st.start[envs] = steps
             st.goal_step[envs] = self._initial_goal(scenes, steps)
-        _refresh(envs, *self._kernel_args(), full_search=True, reset_rc=reset_episode)
+        _refresh_kernel(envs, True, reset_episode, *self._args())
 
     def refresh(self) -> None:
         """Recompute measurements and observations of every env from its current state (e.g. after
         restoring a saved SimState); idempotent for a state reached by stepping."""
-        _refresh(np.arange(self.num_envs), *self._kernel_args(), full_search=False, reset_rc=False)
+        _refresh_kernel(np.arange(self.num_envs), False, False, *self._args())
 
     def fork(self, rows: np.ndarray) -> 'Simulator':
         """A new simulator over the same bank whose envs copy `rows` of this one's state."""
@@ -230,8 +230,8 @@ class Simulator:
         child.state = self.state.take(rows)
         child.measurements = Measurements.empty(child.num_envs)
         child.obs = Observation.empty(child.num_envs, self.config.max_agents, self.config.max_roads)
-        _refresh(np.arange(child.num_envs), *child._kernel_args(), full_search=False,
-                 reset_rc=False)
+        child._cached_args = None
+        _refresh_kernel(np.arange(child.num_envs), False, False, *child._args())
         return child
 
     def step(self, actions: np.ndarray) -> tuple[Observation, Measurements, np.ndarray, np.ndarray]:
@@ -240,7 +240,7 @@ class Simulator:
         Returns (observation, measurements, terminated, truncated). Envs already at the end of
         their log stay there (truncated stays True) until reset."""
         actions = np.ascontiguousarray(actions, np.float64).reshape(self.num_envs, 2)
-        _step_all(actions, *self._kernel_args())
+        _step_kernel(actions, *self._args())
         terminated = np.zeros(self.num_envs, bool)
         truncated = self.state.t >= self.bank.num_steps[self.state.scene] - 1
         return self.obs, self.measurements, terminated, truncated
@@ -249,6 +249,14 @@ class Simulator:
         last = self.bank.num_steps[scenes] - 1
         ahead = np.minimum(last, steps + self.resample_steps)
         return np.where(self.long_scene[scenes], ahead, last)
+
+    def _args(self):
+        """Scratch buffers + every array the kernels read or write, built once: all of them are
+        updated in place, so one tuple serves every call (it keeps the per-call cost down)."""
+        if getattr(self, '_cached_args', None) is None:
+            args = self._kernel_args()
+            self._cached_args = _scratch(args) + args
+        return self._cached_args
 
     def _kernel_args(self):
         b, c, v, st, m, o = self.bank, self.config, self.vehicle, self.state, self.measurements, self.obs
@@ -344,18 +352,10 @@ def _scratch(args):
             np.zeros(most_agents, np.int64))
 
 
-def _refresh(envs, *args, full_search, reset_rc):
-    _refresh_kernel(np.asarray(envs, np.int64), full_search, reset_rc, *_scratch(args), *args)
-
-
 @numba.njit(cache=True)
 def _refresh_kernel(envs, full_search, reset_rc, polys, segs, segd, scratch_d, scratch_j, *args):
     for i in envs:
         _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scratch_j, *args)
-
-
-def _step_all(actions, *args):
-    _step_kernel(actions, *_scratch(args), *args)
 
 
 @numba.njit(cache=True)

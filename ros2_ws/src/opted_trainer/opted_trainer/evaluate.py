@@ -18,7 +18,7 @@ from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig
 
 
-def policy_from_args(args, sim_config_out: list):
+def policy_from_args(args):
     from opted_teacher.lambda_labeller import LogReplayTeacher, TorchTeacher
     if args.policy == 'log':
         return LogReplayTeacher(), SimConfig()
@@ -34,15 +34,26 @@ def policy_from_args(args, sim_config_out: list):
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog='opted evaluate', description=__doc__.splitlines()[0])
     parser.add_argument('--policy', choices=('teacher', 'log'), required=True)
+    parser.add_argument('--through-mpc', action='store_true',
+                        help='drive the teacher through Lambda plans (8 waypoints at 0.5 s) and '
+                             'the MPC controller, as a waypoint student is driven')
+    parser.add_argument('--friction-circle', action='store_true', help='MPC friction circle')
     parser.add_argument('--checkpoint', help='teacher checkpoint (.pt)')
     parser.add_argument('--scenes', default='womd:test', help='scene set (see scenes/sources.py)')
     parser.add_argument('--name', default=None, help='row name in the table')
     parser.add_argument('--out', type=Path, default=None, help='write <out>.json and <out>.md')
     args = parser.parse_args(argv)
     torch.set_num_threads(2)
-    policy, sim_config = policy_from_args(args, [])
+    policy, sim_config = policy_from_args(args)
     scenes = load_scene_set(args.scenes)
     bank = pack_scenes(scenes)
+    if args.through_mpc:
+        from opted_sim.control.mpc import MPCConfig
+        from opted_sim.simulator import Simulator
+        from opted_teacher.lambda_labeller import Lambda
+        from opted_teacher.plan_following import PlanFollowingTeacher
+        policy = PlanFollowingTeacher(Lambda(Simulator(bank, 1, sim_config), policy, 40),
+                                      MPCConfig(friction_circle=args.friction_circle))
     start = time.perf_counter()
     result = evaluate(drive(bank, policy, sim_config))
     result['wall_s'] = time.perf_counter() - start
