@@ -14,7 +14,7 @@ from opted_sim.simulator import SimConfig, Simulator
 from opted_teacher.labeller import LabelRequestError
 from opted_teacher.lambda_labeller import Lambda, LogReplayTeacher, TorchTeacher
 from opted_teacher.policy import TeacherConfig, build_teacher, load_teacher
-from opted_teacher.ppo import PPOConfig, PPOTrainer, gae, obs_to_torch
+from opted_teacher.ppo import PPOConfig, PPOTrainer, gae
 
 DATA = Path(__file__).resolve().parents[1] / 'data' / 'womd'
 

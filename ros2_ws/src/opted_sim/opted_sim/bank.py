@@ -16,7 +16,7 @@ import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
-from opted_sim.scenes.model import LightState, RoadType, Scene
+from opted_sim.scenes.model import Scene
 
 
 @dataclass(frozen=True)
@@ -271,7 +271,3 @@ def _nearest_segments(centres: np.ndarray, a: np.ndarray, b: np.ndarray, k: int)
     order = np.argsort(d, axis=1, kind='stable')[:, :k]
     return np.take_along_axis(idx, order, 1), np.take_along_axis(d, order, 1)
 
-
-LIGHT_STOPS = (int(LightState.STOP), int(LightState.CAUTION))
-ROAD_EDGE = int(RoadType.ROAD_EDGE)
-LANE = int(RoadType.LANE)

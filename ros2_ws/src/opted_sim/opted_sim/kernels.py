@@ -10,12 +10,14 @@ import numba
 import numpy as np
 
 from opted_sim.geometry import (
-    box_corners_cs, boxes_overlap, point_in_box, point_segment_distance, segment_touches_box,
+    box_corners_cs, boxes_overlap, point_segment_distance, segment_touches_box,
 )
+from opted_sim.metrics import CollisionKind
+from opted_sim.scenes.model import LightState, RoadType
 
-NONE, FRONT, REAR, LATERAL = 0, 1, 2, 3          # metrics.CollisionKind
-LANE, ROAD_EDGE = 1, 2                           # scenes.model.RoadType
-LIGHT_STOP, LIGHT_CAUTION = 1, 2                 # scenes.model.LightState
+NONE, FRONT, REAR, LATERAL = (int(k) for k in CollisionKind)
+LANE, ROAD_EDGE = int(RoadType.LANE), int(RoadType.ROAD_EDGE)
+LIGHT_STOP, LIGHT_CAUTION = int(LightState.STOP), int(LightState.CAUTION)
 
 # Columns of bank.agent_frame (T, A_tot, 8) and bank.seg_feat (G, 8), both float32.
 F_X, F_Y, F_COS, F_SIN, F_SPEED, F_LENGTH, F_WIDTH, F_VALID = range(8)

@@ -29,7 +29,6 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -37,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 from scipy.stats import wasserstein_distance
+
+from opted_sim.atomic import write_text_atomic  # noqa: F401  (re-exported for reports)
 
 # Keeps each (episodes x steps x segments) block of the route projection to a few tens of MB.
 _PROJECTION_BLOCK_ELEMENTS = 1 << 21
@@ -548,23 +549,6 @@ def _from_json(value):
     if isinstance(value, list):
         return [_from_json(v) for v in value]
     return value
-
-
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write through a temporary file in the same folder and os.replace, so a reader sees the
-    old file or the whole new one, never a partial write."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name}.', suffix='.tmp')
-    try:
-        with os.fdopen(handle, 'w', encoding='utf-8') as stream:
-            stream.write(text)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        os.unlink(temporary)
-        raise
 
 
 def write_json(path: str | os.PathLike, payload) -> None:

@@ -205,20 +205,10 @@ def to_physical(actions: torch.Tensor) -> torch.Tensor:
 
 def save_teacher(path, model: nn.Module, extra: dict | None = None):
     """Self-contained checkpoint (config + tensors), written atomically."""
-    import os
-    import tempfile
+    from opted_sim.atomic import write_atomic
     payload = {'format': 'opted-teacher-1', 'config': dataclasses.asdict(model.config),
                'state_dict': model.state_dict(), **(extra or {})}
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, suffix='.tmp')
-    os.close(fd)
-    try:
-        torch.save(payload, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    write_atomic(path, lambda stream: torch.save(payload, stream))
 
 
 def load_teacher(path) -> tuple[nn.Module, dict]:

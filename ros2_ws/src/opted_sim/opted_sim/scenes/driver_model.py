@@ -151,8 +151,8 @@ _Limits = namedtuple('_Limits', [
     'change_min_speed', 'change_cooldown', 'lookahead', 'keep_right_bias'])
 _DriverArrays = namedtuple('_DriverArrays', [
     'length', 'width', 'axle', 'desired_speed', 'time_headway', 'min_gap', 'max_accel',
-    'comfort_decel', 'stop_decel', 'politeness', 'change_threshold', 'safe_decel', 'cap_factor', 'change_duration',
-    'stop_wait', 'wander_amplitude', 'wander_wavelength', 'wander_phase'])
+    'comfort_decel', 'stop_decel', 'politeness', 'change_threshold', 'safe_decel', 'cap_factor',
+    'change_duration', 'stop_wait', 'wander_amplitude', 'wander_wavelength', 'wander_phase'])
 
 
 @dataclass(frozen=True, eq=False)

@@ -14,15 +14,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
 import zipfile
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
 
 import numpy as np
 
+from opted_sim.atomic import write_atomic
 from opted_sim.scenes.model import AgentLogs, RoadGraph, Scene, SceneFormatError, TrafficLights
 
 FORMAT_VERSION = 1
@@ -38,22 +37,6 @@ def _array(scene: Scene, name: str) -> np.ndarray:
     for attribute in name.split('.'):
         value = getattr(value, attribute)
     return np.asarray(value)
-
-
-def write_atomic(path: str | os.PathLike, write: Callable[[BinaryIO], None]) -> None:
-    """Call write(stream) on a temporary file beside `path`, then move it over `path`."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name}.', suffix='.tmp')
-    try:
-        with os.fdopen(handle, 'wb') as stream:
-            write(stream)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        os.unlink(temporary)
-        raise
 
 
 def save_scenes(path: str | os.PathLike, scenes: list[Scene]) -> None:
