@@ -123,3 +123,63 @@ def test_label_server_entry_point_answers_across_processes(ros_context):
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+def test_lambda_label_service_on_a_log_replay_source(ros_context):
+    """The demo graph's nodes: scene source -> SceneState -> LabelState served by Lambda."""
+    import numpy as np
+    from hand_scenes import scene_with
+    from opted_interfaces.msg import SceneState
+    from opted_interfaces.srv import LabelState
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    from opted_sim.bank import pack_scenes
+    from opted_sim.ros.log_replay_source import LogReplaySource
+    from opted_sim.simulator import SimConfig, Simulator
+    from opted_teacher.lambda_labeller import Lambda, LogReplayTeacher, TeacherLabeller
+    from opted_teacher.ros.label_server import LabelServer
+
+    bank = pack_scenes([scene_with([(30.0, 3.5, 0.0, 4.0, 2.0)])])
+    config = SimConfig(max_agents=4, max_roads=8)
+    labeller = TeacherLabeller(Lambda(Simulator(bank, 1, config), LogReplayTeacher(), 40))
+    source = LogReplaySource(Simulator(bank, 1, config), scene=0, context=ros_context)
+    server = LabelServer(labeller, context=ros_context)
+    peer = Node('wiring_student', context=ros_context)
+    states = []
+    peer.create_subscription(SceneState, '/scene_source/output/scene_state', states.append, 10)
+    client = peer.create_client(LabelState, '/teacher/label_state')
+    executor = SingleThreadedExecutor(context=ros_context)
+    for node in (source, server, peer):
+        executor.add_node(node)
+    assert client.wait_for_service(timeout_sec=10.0)
+    assert _spin_until(executor, lambda: source.state_pub.get_subscription_count() > 0)
+    source.publish_step(20)
+    assert _spin_until(executor, lambda: states)
+    msg = states[0]
+    assert msg.scene_id == 'hand#0' and msg.step == 20 and len(msg.agents) == 1
+    assert msg.agents[0].valid and msg.agents[0].y == pytest.approx(3.5)
+    assert msg.header.stamp.sec == 2 and msg.ego.speed == pytest.approx(10.0)
+
+    def call(request):
+        future = client.call_async(request)
+        assert _spin_until(executor, future.done)
+        return future.result()
+
+    answer = call(LabelState.Request(state=msg, waypoint_times=TIMES))
+    assert answer.status == LabelState.Response.STATUS_OK, answer.message
+    # The log drives straight on at 10 m/s: the label is 10 t ahead in base_link.
+    np.testing.assert_allclose([w.x for w in answer.plan.waypoints], [10.0 * t for t in TIMES],
+                               atol=0.05)
+    np.testing.assert_allclose([w.y for w in answer.plan.waypoints], 0.0, atol=0.05)
+    msg.scene_id = 'elsewhere#1'
+    unknown = call(LabelState.Request(state=msg, waypoint_times=TIMES))
+    assert unknown.status == LabelState.Response.STATUS_UNKNOWN_SCENE
+    assert 'elsewhere#1' in unknown.message
+    msg.scene_id, msg.step = 'hand#0', 80            # only 1 s of log left for a 4 s plan
+    late = call(LabelState.Request(state=msg, waypoint_times=TIMES))
+    assert late.status == LabelState.Response.STATUS_INVALID_REQUEST
+    assert 'log ends' in late.message
+    executor.shutdown()
+    for node in (source, server, peer):
+        node.destroy_node()

@@ -18,7 +18,7 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'smoke_graph = opted_trainer.ros.smoke_graph:main',
+            'demo = opted_trainer.ros.demo_graph:main',
         ],
     },
 )

@@ -2,9 +2,9 @@
 
 A labeller maps a batch of student states to target plans: for each state, the positions the
 labelling policy drives through at the student's waypoint times, in the student's `base_link`
-frame at that state. The privileged teacher's Lambda implements the same contract; the
-constant-acceleration labeller below needs no scene knowledge and serves as the reference
-baseline (and as the labeller of the smoke graph).
+frame at that state. `TeacherLabeller` (lambda_labeller.py) answers with the privileged teacher;
+the constant-acceleration labeller below needs no scene knowledge and serves as the reference
+baseline.
 """
 from __future__ import annotations
 
@@ -18,16 +18,32 @@ class LabelRequestError(ValueError):
     """A labelling request that cannot be answered (names the offending field)."""
 
 
+class UnknownSceneError(LabelRequestError):
+    """The request names a scene the labeller has not loaded."""
+
+
+@dataclass(frozen=True)
+class StudentStates:
+    """B student states: scene_ids (B,) str, steps (B,) int log step, ego (B, 6) dynamics state
+    (rear-axle x, y, yaw in the scene frame `map`, speed, acceleration, steering)."""
+
+    scene_ids: tuple[str, ...]
+    steps: np.ndarray
+    ego: np.ndarray
+
+
 @dataclass(frozen=True)
 class LabelBatch:
     """Target plans for a batch of B states with H waypoints each.
 
     waypoints: (B, H, 2) float64, metres, (x forward, y left) in base_link at each state.
+    valid: (B, H) bool, False where the labeller could not drive that far (end of the log).
     action_mean: (B, 2) float64, (acceleration m/s^2, steering rad) the labeller would apply now.
     action_std: (B, 2) float64, standard deviation of that action (> 0).
     """
 
     waypoints: np.ndarray
+    valid: np.ndarray
     action_mean: np.ndarray
     action_std: np.ndarray
 
@@ -35,7 +51,7 @@ class LabelBatch:
 class Labeller(Protocol):
     max_horizon_s: float
 
-    def label(self, speed: np.ndarray, acceleration: np.ndarray, times: np.ndarray) -> LabelBatch:
+    def label(self, states: StudentStates, times: np.ndarray) -> LabelBatch:
         ...
 
 
@@ -68,12 +84,12 @@ class ConstantAccelerationLabeller:
     action_std: tuple[float, float] = field(
         default=(0.1, 0.01), metadata={'doc': '(m/s^2, rad) spread reported with the action'})
 
-    def label(self, speed: np.ndarray, acceleration: np.ndarray, times: np.ndarray) -> LabelBatch:
+    def label(self, states: StudentStates, times: np.ndarray) -> LabelBatch:
         times = validate_times(times, self.max_horizon_s)
-        speed = np.asarray(speed, dtype=np.float64)[:, None]
-        accel = np.asarray(acceleration, dtype=np.float64)[:, None]
-        if speed.shape[0] != times.shape[0] or accel.shape[0] != times.shape[0]:
-            raise LabelRequestError('speed/acceleration: batch size differs from waypoint_times')
+        ego = np.asarray(states.ego, dtype=np.float64).reshape(-1, 6)
+        if ego.shape[0] != times.shape[0]:
+            raise LabelRequestError('ego: batch size differs from waypoint_times')
+        speed, accel = ego[:, 3:4], ego[:, 4:5]
         # Decelerating vehicles stop rather than reverse.
         braking = (accel < 0.0) & (speed > 0.0)
         t_stop = np.where(braking, -speed / np.where(braking, accel, -1.0), np.inf)
@@ -83,4 +99,5 @@ class ConstantAccelerationLabeller:
         batch = speed.shape[0]
         mean = np.concatenate([accel, np.zeros((batch, 1))], axis=1)
         std = np.broadcast_to(np.asarray(self.action_std, dtype=np.float64), (batch, 2)).copy()
-        return LabelBatch(waypoints=waypoints, action_mean=mean, action_std=std)
+        return LabelBatch(waypoints=waypoints, valid=np.ones(times.shape, bool), action_mean=mean,
+                          action_std=std)

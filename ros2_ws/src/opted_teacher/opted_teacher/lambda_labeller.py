@@ -15,7 +15,9 @@ import numpy as np
 import torch
 
 from opted_sim.simulator import Simulator
-from opted_teacher.labeller import LabelRequestError, validate_times
+from opted_teacher.labeller import (
+    LabelBatch, LabelRequestError, StudentStates, UnknownSceneError, validate_times,
+)
 from opted_teacher.policy import ACTION_SCALE
 from opted_teacher.ppo import obs_to_torch
 
@@ -119,3 +121,23 @@ def _resample(rollout, reached, times, dt):
     points = (1 - w) * local[rows, lo] + w * local[rows, lo + 1]
     valid = reached[rows, lo] & (reached[rows, lo + 1] | (w[..., 0] == 0))
     return points, valid
+
+
+class TeacherLabeller:
+    """The Labeller contract (labeller.py) over Lambda: scenes are named by their scene_id."""
+
+    def __init__(self, labeller: Lambda):
+        self.labeller = labeller
+        self.max_horizon_s = labeller.max_horizon_s
+        self.index = {sid: i for i, sid in enumerate(labeller.base.bank.scene_ids)}
+
+    def label(self, states: StudentStates, times: np.ndarray) -> LabelBatch:
+        missing = [s for s in states.scene_ids if s not in self.index]
+        if missing:
+            raise UnknownSceneError(f"state.scene_id: '{missing[0]}' is not loaded")
+        scenes = np.array([self.index[s] for s in states.scene_ids], np.int64)
+        steps = np.asarray(states.steps, np.int64)
+        if np.any(steps < 0) or np.any(steps >= self.labeller.base.bank.num_steps[scenes] - 1):
+            raise LabelRequestError('state.step: outside the scene log')
+        labels = self.labeller.label(scenes, steps, states.ego, times)
+        return LabelBatch(labels.waypoints, labels.valid, labels.action_mean, labels.action_std)

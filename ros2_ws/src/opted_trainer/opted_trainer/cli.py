@@ -10,9 +10,9 @@ import importlib
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    'demo': ('opted_trainer.ros.smoke_graph:main',
-             'the main job; for now the smoke graph (scene source, teacher label service and a '
-             'labelling client on one executor)'),
+    'demo': ('opted_trainer.ros.demo_graph:main',
+             'the main job: the shipped teacher labels a shipped real scene over ROS 2 (scene '
+             'source, Lambda label service, student-side client)'),
     'generate': ('opted_sim.scenes.generator:main',
                  'generate a procedural scene corpus into the scene cache'),
     'log-replay': ('opted_sim.log_replay:main',

@@ -14,7 +14,9 @@ from opted_interfaces.srv import LabelState
 from rclpy.node import Node
 
 from opted_sim.ros.params import declare_config
-from opted_teacher.labeller import ConstantAccelerationLabeller, Labeller, LabelRequestError
+from opted_teacher.labeller import (
+    ConstantAccelerationLabeller, Labeller, LabelRequestError, StudentStates, UnknownSceneError,
+)
 
 BASE_LINK = 'base_link'
 
@@ -44,10 +46,21 @@ class LabelServer(Node):
             return response
         ego = request.state.ego
         times = np.asarray(request.waypoint_times, dtype=np.float64)[None, :]
+        states = StudentStates(
+            (request.state.scene_id,), np.array([request.state.step]),
+            np.array([[ego.x, ego.y, ego.yaw, ego.speed, ego.acceleration, ego.steering_angle]]))
         try:
-            batch = self.labeller.label(np.array([ego.speed]), np.array([ego.acceleration]), times)
+            batch = self.labeller.label(states, times)
+        except UnknownSceneError as exc:
+            response.status, response.message = LabelState.Response.STATUS_UNKNOWN_SCENE, str(exc)
+            return response
         except LabelRequestError as exc:
             response.status, response.message = LabelState.Response.STATUS_INVALID_REQUEST, str(exc)
+            return response
+        if not batch.valid[0].all():
+            response.status = LabelState.Response.STATUS_INVALID_REQUEST
+            response.message = ('waypoint_times: the scene log ends before '
+                                f'{times[0][~batch.valid[0]][0]:.2f} s')
             return response
         response.plan.waypoints = [
             Waypoint(t=float(t), x=float(x), y=float(y))
