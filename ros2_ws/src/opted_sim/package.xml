@@ -20,6 +20,7 @@
   <exec_depend>python3-casadi</exec_depend>
   <exec_depend>python3-gymnasium</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
+  <exec_depend>python3-opencv</exec_depend>
 
   <export>
     <build_type>ament_python</build_type>

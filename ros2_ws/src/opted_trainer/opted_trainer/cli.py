@@ -21,11 +21,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
                       'PPO training of the privileged teacher (resumable run folder)'),
     'evaluate': ('opted_trainer.evaluate:main',
                  'closed-loop metrics of a policy on a scene set (JSON + Markdown table)'),
+    'contact-sheet': ('opted_sim.render.contact_sheet:main',
+                      'PNG of camera frames next to bird\'s-eye views of the same states'),
     'bench': ('opted_trainer.cli:bench', 'benchmarks: `opted bench <name> --help`'),
 }
 
 BENCHES: dict[str, tuple[str, str]] = {
     'sim': ('opted_sim.bench_sim:main', 'simulator agent-steps/s, forks, vs highway-env'),
+    'render': ('opted_sim.render.bench:main', 'camera frames/s at 256x128 and 512x320, one core'),
     'mpc': ('opted_sim.control.bench_mpc:main', 'MPC solve time per step, per solver'),
     'ppo': ('opted_teacher.bench:ppo', 'end-to-end PPO environment steps/s'),
     'label': ('opted_teacher.bench:label', 'Lambda labels/s at K = 40'),

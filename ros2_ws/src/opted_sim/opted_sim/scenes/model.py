@@ -160,7 +160,7 @@ class TrafficLights:
 
     lanes: (S,) int64, index into RoadGraph of the lane the signal controls.
     states: (S, T) int8, LightState.
-    stop_points: (S, 2) float32, where vehicles on that lane stop (end of the lane).
+    stop_points: (S, 2) float32, the stop line where traffic controlled by the signal waits.
     """
 
     lanes: np.ndarray

@@ -18,7 +18,8 @@ import numpy as np
 
 from opted_sim.scenes.lane_graph import LaneGraphConfig, infer_lane_graph
 from opted_sim.scenes.model import (
-    AgentLogs, AgentType, LightState, RoadGraph, RoadType, Scene, SceneFormatError, TrafficLights,
+    AgentLogs, AgentType, LightState, LineColour, LineStyle, RoadGraph, RoadType, Scene,
+    SceneFormatError, TrafficLights,
 )
 
 FILL = -10000.0
@@ -26,6 +27,13 @@ _ROAD_TYPES = {'lane': RoadType.LANE, 'road_edge': RoadType.ROAD_EDGE,
                'road_line': RoadType.ROAD_LINE, 'crosswalk': RoadType.CROSSWALK,
                'speed_bump': RoadType.SPEED_BUMP, 'stop_sign': RoadType.STOP_SIGN,
                'driveway': RoadType.DRIVEWAY}
+# GPUDrive's `map_element_id` of road lines is WOMD's RoadLine type + 5 (newer files only).
+_LINE_KINDS = {6: (LineStyle.BROKEN, LineColour.WHITE), 7: (LineStyle.SOLID, LineColour.WHITE),
+               8: (LineStyle.DOUBLE_SOLID, LineColour.WHITE),
+               9: (LineStyle.BROKEN, LineColour.YELLOW), 10: (LineStyle.BROKEN, LineColour.YELLOW),
+               11: (LineStyle.SOLID, LineColour.YELLOW),
+               12: (LineStyle.DOUBLE_SOLID, LineColour.YELLOW),
+               13: (LineStyle.SOLID, LineColour.YELLOW)}    # passing double yellow
 _AGENT_TYPES = {'vehicle': AgentType.VEHICLE, 'pedestrian': AgentType.PEDESTRIAN,
                 'cyclist': AgentType.CYCLIST}
 
@@ -147,7 +155,7 @@ def load_womd_file(path: str | os.PathLike, config: WomdConfig = WomdConfig()) -
     vel = np.where(valid[..., None], vel, 0.0)
     yaw = np.where(valid, yaw, 0.0)
 
-    polylines, road_types, road_ids = [], [], []
+    polylines, road_types, road_ids, styles, colours = [], [], [], [], []
     for r, road in enumerate(roads):
         where = f'roads[{r}]'
         kind = reader.get(road, 'type', where, str)
@@ -161,6 +169,10 @@ def load_womd_file(path: str | os.PathLike, config: WomdConfig = WomdConfig()) -
         polylines.append(pts - origin)
         road_types.append(_ROAD_TYPES[kind])
         road_ids.append(int(road.get('id', r)))
+        style, colour = (_LINE_KINDS.get(road.get('map_element_id'), (0, 0))
+                         if kind == 'road_line' else (0, 0))
+        styles.append(style)
+        colours.append(colour)
     lane_idx = [r for r, t in enumerate(road_types) if t == RoadType.LANE]
     succ_l, left_l, right_l = infer_lane_graph([polylines[r] for r in lane_idx], config.lane_graph)
     successors = [[] for _ in polylines]
@@ -170,11 +182,12 @@ def load_womd_file(path: str | os.PathLike, config: WomdConfig = WomdConfig()) -
         successors[r] = [lane_idx[j] for j in succ_l[k]]
         left[r] = lane_idx[left_l[k]] if left_l[k] >= 0 else -1
         right[r] = lane_idx[right_l[k]] if right_l[k] >= 0 else -1
-    graph = RoadGraph.from_polylines(polylines, road_types, source_ids=road_ids,
+    graph = RoadGraph.from_polylines(polylines, road_types, line_style=styles,
+                                     line_colour=colours, source_ids=road_ids,
                                      successors=successors, left_neighbour=left,
                                      right_neighbour=right)
     lights = _traffic_lights(reader, raw.get('tl_states') or {}, road_ids, road_types, polylines,
-                             steps)
+                             steps, origin)
     agents = AgentLogs(xy=xy.astype(np.float32), yaw=yaw.astype(np.float32),
                        velocity=vel.astype(np.float32), valid=valid,
                        length=size[:, 0].astype(np.float32), width=size[:, 1].astype(np.float32),
@@ -198,7 +211,9 @@ def _ego_candidates(metadata, agents: AgentLogs, config: WomdConfig) -> list[int
 
 
 def _traffic_lights(reader: _Reader, tl_states: dict, road_ids, road_types, polylines,
-                    steps: int) -> TrafficLights:
+                    steps: int, origin: np.ndarray) -> TrafficLights:
+    """WOMD signals control the lane that starts at their stop line (the signal's x, y is that
+    lane's first point), so that is the stop point."""
     by_id = {rid: r for r, (rid, t) in enumerate(zip(road_ids, road_types)) if t == RoadType.LANE}
     lanes, states, stops = [], [], []
     for key, entry in tl_states.items():
@@ -214,7 +229,11 @@ def _traffic_lights(reader: _Reader, tl_states: dict, road_ids, road_types, poly
                 row[int(t)] = _light_state(str(s))
         lanes.append(lane)
         states.append(row)
-        stops.append(polylines[lane][-1])
+        xs, ys = entry.get('x'), entry.get('y')
+        if isinstance(xs, list) and isinstance(ys, list) and xs and ys:
+            stops.append(np.array([xs[0], ys[0]], np.float64) - origin)
+        else:
+            stops.append(polylines[lane][0])
     if not lanes:
         return TrafficLights.none(steps)
     return TrafficLights(np.array(lanes, np.int64), np.stack(states),
