@@ -21,6 +21,12 @@ def _spin_until(executor, predicate, timeout_s=10.0):
     return predicate()
 
 
+def _call(executor, client, request):
+    future = client.call_async(request)
+    assert _spin_until(executor, future.done)
+    return future.result()
+
+
 def _scene_state(speed=12.0, acceleration=0.0):
     from opted_interfaces.msg import AgentState, SceneState
     msg = SceneState(scene_id='wiring#0', step=11)
@@ -63,12 +69,7 @@ def test_scene_state_and_label_service_in_process(ros_context):
     assert len(got.agents) == 1 and got.agents[0].id == 7
     assert got.agents[0].type == got.agents[0].TYPE_PEDESTRIAN and got.agents[0].vy == pytest.approx(1.2)
 
-    def call(request):
-        future = client.call_async(request)
-        assert _spin_until(executor, future.done)
-        return future.result()
-
-    ok = call(LabelState.Request(state=got, waypoint_times=TIMES))
+    ok = _call(executor, client, LabelState.Request(state=got, waypoint_times=TIMES))
     assert ok.status == LabelState.Response.STATUS_OK, ok.message
     assert ok.plan.header.frame_id == 'base_link'
     assert (ok.plan.header.stamp.sec, ok.plan.header.stamp.nanosec) == (1, 100_000_000)
@@ -76,12 +77,12 @@ def test_scene_state_and_label_service_in_process(ros_context):
     assert [w.x for w in ok.plan.waypoints] == pytest.approx([12.0 * t for t in TIMES])
     assert ok.action.acceleration_std > 0.0
 
-    bad_times = call(LabelState.Request(state=got, waypoint_times=[1.0, 0.5]))
+    bad_times = _call(executor, client, LabelState.Request(state=got, waypoint_times=[1.0, 0.5]))
     assert bad_times.status == LabelState.Response.STATUS_INVALID_REQUEST
     assert 'strictly increase' in bad_times.message and not bad_times.plan.waypoints
 
     got.ego.speed = float('nan')
-    bad_state = call(LabelState.Request(state=got, waypoint_times=TIMES))
+    bad_state = _call(executor, client, LabelState.Request(state=got, waypoint_times=TIMES))
     assert bad_state.status == LabelState.Response.STATUS_INVALID_REQUEST
     assert 'state.ego.speed' in bad_state.message
 
@@ -161,23 +162,18 @@ def test_lambda_label_service_on_a_log_replay_source(ros_context):
     assert msg.agents[0].valid and msg.agents[0].y == pytest.approx(3.5)
     assert msg.header.stamp.sec == 2 and msg.ego.speed == pytest.approx(10.0)
 
-    def call(request):
-        future = client.call_async(request)
-        assert _spin_until(executor, future.done)
-        return future.result()
-
-    answer = call(LabelState.Request(state=msg, waypoint_times=TIMES))
+    answer = _call(executor, client, LabelState.Request(state=msg, waypoint_times=TIMES))
     assert answer.status == LabelState.Response.STATUS_OK, answer.message
     # The log drives straight on at 10 m/s: the label is 10 t ahead in base_link.
     np.testing.assert_allclose([w.x for w in answer.plan.waypoints], [10.0 * t for t in TIMES],
                                atol=0.05)
     np.testing.assert_allclose([w.y for w in answer.plan.waypoints], 0.0, atol=0.05)
     msg.scene_id = 'elsewhere#1'
-    unknown = call(LabelState.Request(state=msg, waypoint_times=TIMES))
+    unknown = _call(executor, client, LabelState.Request(state=msg, waypoint_times=TIMES))
     assert unknown.status == LabelState.Response.STATUS_UNKNOWN_SCENE
     assert 'elsewhere#1' in unknown.message
     msg.scene_id, msg.step = 'hand#0', 80            # only 1 s of log left for a 4 s plan
-    late = call(LabelState.Request(state=msg, waypoint_times=TIMES))
+    late = _call(executor, client, LabelState.Request(state=msg, waypoint_times=TIMES))
     assert late.status == LabelState.Response.STATUS_INVALID_REQUEST
     assert 'log ends' in late.message
     executor.shutdown()
