@@ -27,15 +27,20 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     return p
 
 
+def _simulator(args, num_envs: int) -> Simulator:
+    """The benchmarks' simulator over the chosen scenes, torch threads set."""
+    torch.set_num_threads(args.threads)
+    bank = pack_scenes(load_scene_set(args.scenes))
+    return Simulator(bank, num_envs, SimConfig(max_agents=args.max_agents,
+                                               max_roads=args.max_roads))
+
+
 def ppo(argv=None) -> int:
     p = _parser('opted bench ppo')
     p.add_argument('--num-envs', type=int, default=256)
     p.add_argument('--iterations', type=int, default=3)
     args = p.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    bank = pack_scenes(load_scene_set(args.scenes))
-    sim = Simulator(bank, args.num_envs, SimConfig(max_agents=args.max_agents,
-                                                   max_roads=args.max_roads))
+    sim = _simulator(args, args.num_envs)
     trainer = PPOTrainer(sim, DenseRouteReward(), PPOConfig(num_envs=args.num_envs),
                          TeacherConfig(width=args.width))
     trainer.train_iteration()                                  # compile and warm up
@@ -55,9 +60,8 @@ def label(argv=None) -> int:
     p.add_argument('--batch', type=int, default=512)
     p.add_argument('--rounds', type=int, default=3)
     args = p.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    bank = pack_scenes(load_scene_set(args.scenes))
-    sim = Simulator(bank, 1, SimConfig(max_agents=args.max_agents, max_roads=args.max_roads))
+    sim = _simulator(args, 1)
+    bank = sim.bank
     labeller = Lambda(sim, TorchTeacher(build_teacher(TeacherConfig(width=args.width))), 40)
     rng = np.random.default_rng(0)
     scenes = rng.integers(0, bank.num_scenes, args.batch)
