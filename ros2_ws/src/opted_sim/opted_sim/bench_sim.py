@@ -15,17 +15,14 @@ import resource
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
 from opted_sim.bank import pack_scenes
+from opted_sim.scenes.sources import REPO, WOMD_DIR
 from opted_sim.scenes.womd import load_womd_dir
 from opted_sim.simulator import Simulator
 
-REPO = Path(__file__).resolve()
-while not (REPO / 'requirements.lock').exists() and REPO != REPO.parent:
-    REPO = REPO.parent
 HIGHWAY_ENV = 'highway-env==1.12.1'
 HIGHWAY_SCRIPT = '''
 import time, gymnasium as gym, highway_env  # noqa: F401
@@ -108,7 +105,7 @@ def _highway_env(seconds: float) -> tuple[float | None, str]:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog='opted bench sim', description=__doc__.splitlines()[0])
     parser.add_argument('--seconds', type=float, default=5.0, help='timing window per batch size')
-    parser.add_argument('--data', default=str(REPO / 'data' / 'womd'), help='WOMD scene folder')
+    parser.add_argument('--data', default=str(WOMD_DIR), help='WOMD scene folder')
     parser.add_argument('--skip-highway-env', action='store_true', help='do not run highway-env')
     args = parser.parse_args(argv)
     try:

@@ -75,19 +75,15 @@ def main(argv=None) -> int:
     """`scripts/opted log-replay`: both replays on the shipped WOMD scenes, with the exceptions."""
     import argparse
     import json
-    from pathlib import Path
-
     from opted_sim.bank import pack_scenes
+    from opted_sim.scenes.sources import WOMD_DIR
     from opted_sim.scenes.womd import load_womd_dir
 
-    repo = Path(__file__).resolve()
-    while not (repo / 'requirements.lock').exists() and repo != repo.parent:
-        repo = repo.parent
     parser = argparse.ArgumentParser(
         prog='opted log-replay',
         description='Replay every real ego-episode through the simulator: inverse-dynamics '
                     'actions (ADE to the log) and the log itself (collisions, off-road).')
-    parser.add_argument('--data', default=str(repo / 'data' / 'womd'), help='WOMD scene folder')
+    parser.add_argument('--data', default=str(WOMD_DIR), help='WOMD scene folder')
     parser.add_argument('--ade-threshold', type=float, default=0.5, help='m')
     args = parser.parse_args(argv)
     bank = pack_scenes(load_womd_dir(args.data))

@@ -11,13 +11,12 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from opted_sim.paths import repo_root
 from opted_sim.scenes.model import Scene
 from opted_sim.scenes.splits import womd_files
 from opted_sim.scenes.womd import load_womd_dir
 
-REPO = Path(__file__).resolve()
-while not (REPO / 'requirements.lock').exists() and REPO != REPO.parent:
-    REPO = REPO.parent
+REPO = repo_root()
 WOMD_DIR = Path(os.environ.get('OPTED_WOMD_DIR', REPO / 'data' / 'womd'))
 
 

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from opted_sim.atomic import write_atomic
+from opted_sim.paths import repo_root
 from opted_sim.scenes.model import AgentLogs, RoadGraph, Scene, SceneFormatError, TrafficLights
 
 FORMAT_VERSION = 1
@@ -120,11 +121,7 @@ def default_cache_dir() -> Path:
     <repository root>/cache/scenes (the root is the folder holding requirements.lock)."""
     if os.environ.get('OPTED_CACHE_DIR'):
         return Path(os.environ['OPTED_CACHE_DIR']) / 'scenes'
-    for folder in Path(__file__).resolve().parents:
-        if (folder / 'requirements.lock').is_file():
-            return folder / 'cache' / 'scenes'
-    raise FileNotFoundError('no repository root (a folder with requirements.lock) above '
-                            f'{Path(__file__).resolve()}; set OPTED_CACHE_DIR or pass a folder')
+    return repo_root() / 'cache' / 'scenes'
 
 
 def corpus_folder(cache_dir: str | os.PathLike, key: CorpusKey) -> Path:
