@@ -1,6 +1,7 @@
 """ROS wiring: real nodes exchange the project's custom messages and call its custom service."""
 import math
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -91,7 +92,7 @@ def test_scene_state_and_label_service_in_process(ros_context):
     peer.destroy_node()
 
 
-def test_label_server_entry_point_answers_across_processes(ros_context):
+def test_label_server_entry_point_answers_across_processes(ros_context, tmp_path):
     """The installed console script runs as its own process and serves the test process."""
     from opted_interfaces.srv import LabelState
     from rclpy.executors import SingleThreadedExecutor
@@ -99,14 +100,16 @@ def test_label_server_entry_point_answers_across_processes(ros_context):
 
     script = Path(sys.prefix) / 'lib' / 'opted_teacher' / 'label_server'
     assert script.is_file(), f'entry point not installed at {script}'
-    proc = subprocess.Popen([str(script), '--ros-args', '-p', 'max_horizon_s:=3.0'],
-                            env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    # The node's output goes to a file, not a pipe: a pipe nobody drains can block the node.
+    log = tmp_path / 'label_server.log'
+    with open(log, 'wb') as out:
+        proc = subprocess.Popen([str(script), '--ros-args', '-p', 'max_horizon_s:=3.0'],
+                                env=dict(os.environ), stdout=out, stderr=subprocess.STDOUT)
     try:
         node = Node('wiring_remote_client', context=ros_context)
         client = node.create_client(LabelState, '/teacher/label_state')
         if not client.wait_for_service(timeout_sec=30.0):
-            proc.terminate()
-            pytest.fail('label_server process did not come up: ' + proc.communicate(timeout=10)[0].decode())
+            pytest.fail('label_server process did not come up: ' + log.read_text())
         executor = SingleThreadedExecutor(context=ros_context)
         executor.add_node(node)
         future = client.call_async(LabelState.Request(state=_scene_state(5.0, -1.0),
@@ -121,9 +124,16 @@ def test_label_server_entry_point_answers_across_processes(ros_context):
         assert future.result().status == LabelState.Response.STATUS_INVALID_REQUEST
         executor.shutdown()
         node.destroy_node()
+        # Stopped the way `ros2 launch` stops it: SIGINT is a clean exit, not a traceback.
+        proc.send_signal(signal.SIGINT)
+        try:
+            assert proc.wait(timeout=60) == 0, log.read_text()
+        except subprocess.TimeoutExpired:
+            pytest.fail('label_server did not exit within 60 s of SIGINT: ' + log.read_text())
     finally:
-        proc.terminate()
-        proc.wait(timeout=10)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
 
 
 def test_lambda_label_service_on_a_log_replay_source(ros_context):

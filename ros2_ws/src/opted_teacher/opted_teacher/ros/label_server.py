@@ -8,11 +8,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import rclpy
 from opted_interfaces.msg import ActionDistribution, Waypoint
 from opted_interfaces.srv import LabelState
 from rclpy.node import Node
 
+from opted_sim.ros.lifecycle import run_node
 from opted_sim.ros.params import declare_config
 from opted_teacher.labeller import (
     ConstantAccelerationLabeller, Labeller, LabelRequestError, StudentStates, UnknownSceneError,
@@ -74,12 +74,4 @@ class LabelServer(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = LabelServer()
-    try:
-        rclpy.spin(node)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    return run_node(LabelServer, args)
