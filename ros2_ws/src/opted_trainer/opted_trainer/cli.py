@@ -19,6 +19,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
                    'replay the real WOMD logs through the simulator and report the exceptions'),
     'train-teacher': ('opted_teacher.train:main',
                       'PPO training of the privileged teacher (resumable run folder)'),
+    'pretrain-student': ('opted_student.bc:main',
+                         'behaviour-cloning pre-training of a camera student on rendered logs '
+                         '(resumable run folder)'),
+    'finetune': ('opted_trainer.finetune:main',
+                 'closed-loop post-training of a camera student: OPTED, or the BC / RoaD '
+                 'baselines (resumable run folder)'),
+    'experiment': ('opted_trainer.experiments:main',
+                   "the paper's experiments: `opted experiment table1 --help`"),
     'evaluate': ('opted_trainer.evaluate:main',
                  'closed-loop metrics of a policy on a scene set (JSON + Markdown table)'),
     'contact-sheet': ('opted_sim.render.contact_sheet:main',
@@ -32,6 +40,10 @@ BENCHES: dict[str, tuple[str, str]] = {
     'mpc': ('opted_sim.control.bench_mpc:main', 'MPC solve time per step, per solver'),
     'ppo': ('opted_teacher.bench:ppo', 'end-to-end PPO environment steps/s'),
     'label': ('opted_teacher.bench:label', 'Lambda labels/s at K = 40'),
+    'iteration': ('opted_trainer.bench:iteration',
+                  'one OPTED iteration (32 scenes): collect, label, update seconds'),
+    'student': ('opted_student.bench:main',
+                'camera students: planning latency per step, batch 1, CPU'),
 }
 
 

@@ -1,7 +1,8 @@
 """`scripts/opted evaluate`: closed-loop metrics of a policy on a scene set, as JSON + Markdown.
 
 Policies: `teacher` (a checkpoint, driven with its mean actions), `log` (the recovered log
-actions: the human reference every metric is read against).
+actions: the human reference every metric is read against), `student` (a camera student
+checkpoint: rendered camera -> waypoints -> MPC, the way it drives in the OPTED loop).
 """
 from __future__ import annotations
 
@@ -31,23 +32,38 @@ def policy_from_args(args):
                                           max_roads=int(sim.get('max_roads', 200)))
 
 
+def student_policy(args, scenes):
+    from opted_sim.control.mpc import MPCConfig
+    from opted_sim.render.rasterizer import Rasterizer
+    from opted_student.driver import CameraStudentDriver
+    from opted_student.models import load_student
+    if not args.checkpoint:
+        raise SystemExit('evaluate: --policy student needs --checkpoint')
+    model, _ = load_student(args.checkpoint)
+    return CameraStudentDriver(model, Rasterizer(scenes),
+                               MPCConfig(friction_circle=args.friction_circle))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog='opted evaluate', description=__doc__.splitlines()[0])
-    parser.add_argument('--policy', choices=('teacher', 'log'), required=True)
+    parser.add_argument('--policy', choices=('teacher', 'log', 'student'), required=True)
     parser.add_argument('--through-mpc', action='store_true',
                         help='drive the teacher through Lambda plans (8 waypoints at 0.5 s) and '
                              'the MPC controller, as a waypoint student is driven')
     parser.add_argument('--friction-circle', action='store_true', help='MPC friction circle')
-    parser.add_argument('--checkpoint', help='teacher checkpoint (.pt)')
+    parser.add_argument('--checkpoint', help='teacher or student checkpoint (.pt)')
     parser.add_argument('--scenes', default='womd:test', help='scene set (see scenes/sources.py)')
     parser.add_argument('--name', default=None, help='row name in the table')
     parser.add_argument('--out', type=Path, default=None, help='write <out>.json and <out>.md')
     args = parser.parse_args(argv)
     torch.set_num_threads(2)
-    policy, sim_config = policy_from_args(args)
     scenes = load_scene_set(args.scenes)
     bank = pack_scenes(scenes)
-    if args.through_mpc:
+    if args.policy == 'student':
+        policy, sim_config = student_policy(args, scenes), SimConfig()
+    else:
+        policy, sim_config = policy_from_args(args)
+    if args.through_mpc and args.policy != 'student':
         from opted_sim.control.mpc import MPCConfig
         from opted_sim.simulator import Simulator
         from opted_teacher.lambda_labeller import Lambda

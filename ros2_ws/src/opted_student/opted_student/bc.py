@@ -1,0 +1,213 @@
+"""`scripts/opted pretrain-student`: open-loop behaviour cloning of a camera student on logs.
+
+Trains on logged human trajectories of the generated "pretrain" domain, rendered on the fly with a
+fresh random appearance per sample; evaluates ADE@3 s on held-out pretrain-domain scenes and on the
+target domain (where it should be worse: the domain gap OPTED closes), against the constant-
+velocity baseline. A run folder holds args.json, checkpoint.pt (full state, atomic), log.csv,
+curve.png and student.pt; re-running the same command resumes.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from opted_sim.bank import pack_scenes
+from opted_sim.render.rasterizer import Rasterizer
+from opted_sim.scenes.sources import load_scene_set
+from opted_student.data import LogSamples, ade, constant_velocity
+from opted_student.models import (build_student, ltf_config, measurements_to_tensors,
+                                  save_student, vavam_config)
+
+SETTINGS = ('student', 'scenes', 'batch', 'lr', 'width', 'seed', 'randomize')
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog='opted pretrain-student', description=__doc__.splitlines()[0])
+    p.add_argument('--student', choices=('ltf', 'vavam', 'action'), required=True,
+                   help='camera waypoint students ltf, vavam; the vectorized action student')
+    p.add_argument('--run-dir', type=Path, required=True, help='run folder (resumes if present)')
+    p.add_argument('--scenes', default='gen:pretrain:1000', help='training scene set')
+    p.add_argument('--eval-scenes', default='gen:pretrain:100:1000',
+                   help='held-out scenes of the training domain')
+    p.add_argument('--target-scenes', default='gen:target:100:1000',
+                   help='held-out scenes of the target domain')
+    p.add_argument('--steps', type=int, default=3000,
+                   help='total optimiser steps of the run (camera students)')
+    p.add_argument('--epochs', type=int, default=20,
+                   help='behaviour-cloning epochs over the logged states (action student)')
+    p.add_argument('--batch', type=int, default=64)
+    p.add_argument('--lr', type=float, default=5e-4, help='(action student: 1e-3 is usual)')
+    p.add_argument('--width', type=int, default=32,
+                   help='channels of the first conv layer (action student: token width)')
+    p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--randomize', type=int, default=1,
+                   help='1: random appearance per training sample, 0: canonical look')
+    p.add_argument('--eval-every', type=int, default=250, help='steps between held-out ADE')
+    p.add_argument('--eval-samples', type=int, default=512)
+    p.add_argument('--threads', type=int, default=2, help='torch threads')
+    return p
+
+
+class Evaluator:
+    """ADE@3 s on a fixed subset of held-out samples, rendered once with the canonical look."""
+
+    def __init__(self, samples: LogSamples, renderer, count: int, seed: int = 0):
+        rows = np.random.default_rng(seed).choice(len(samples), min(count, len(samples)),
+                                                  replace=False)
+        self.obs, self.target = samples.batch(np.sort(rows), renderer, seed=None)
+        self.times = samples.config.times
+        self.cv_ade = ade(constant_velocity(self.obs.speed, self.times), self.target, self.times)
+
+    @torch.inference_mode()
+    def __call__(self, model) -> float:
+        was = model.training
+        model.eval()
+        preds = [model(self._slice(lo)).numpy() for lo in range(0, self.obs.batch, 128)]
+        model.train(was)
+        return ade(np.concatenate(preds), self.target, self.times)
+
+    def _slice(self, lo):
+        from opted_student.observation import CameraObservation
+        o, hi = self.obs, lo + 128
+        return CameraObservation(o.frames[lo:hi], o.speed[lo:hi], o.accel[lo:hi], o.command[lo:hi])
+
+
+def plot_curve(log_path: Path, png: Path):
+    import csv
+
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    rows = list(csv.DictReader(open(log_path)))
+    if not rows:
+        return
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+    steps = [int(r['step']) for r in rows]
+    axes[0].plot(steps, [float(r['loss']) for r in rows])
+    axes[0].set_title('training loss')
+    axes[0].set_yscale('log')
+    ev = [r for r in rows if r['ade_pretrain']]
+    for key, label in (('ade_pretrain', 'pretrain domain'), ('ade_target', 'target domain'),
+                       ('cv_pretrain', 'const. velocity, pretrain'),
+                       ('cv_target', 'const. velocity, target')):
+        axes[1].plot([int(r['step']) for r in ev], [float(r[key]) for r in ev], label=label,
+                     linestyle='--' if key.startswith('cv') else '-')
+    axes[1].set_title('held-out ADE@3 s (m)')
+    axes[1].legend(fontsize=7)
+    for ax in axes:
+        ax.set_xlabel('optimiser step')
+    fig.tight_layout()
+    tmp = png.with_suffix('.tmp.png')
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(png)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.student == 'action':
+        from opted_student.action import pretrain_action_student
+        return pretrain_action_student(args)
+    torch.set_num_threads(args.threads)
+    run = args.run_dir
+    run.mkdir(parents=True, exist_ok=True)
+    settings = {k: getattr(args, k) for k in SETTINGS}
+    settings_path = run / 'args.json'
+    if settings_path.exists():
+        before = json.loads(settings_path.read_text())
+        for key, value in settings.items():
+            if before.get(key) != value:
+                print(f'pretrain-student: {run} was started with {key}={before.get(key)!r}, not '
+                      f'{value!r}; use another --run-dir', file=sys.stderr)
+                return 2
+    else:
+        settings_path.write_text(json.dumps(settings, indent=1))
+
+    config = (ltf_config if args.student == 'ltf' else vavam_config)(width=args.width)
+    train_scenes = load_scene_set(args.scenes, progress=True)
+    eval_scenes = load_scene_set(args.eval_scenes)
+    target_scenes = load_scene_set(args.target_scenes)
+    renderer = Rasterizer(train_scenes + eval_scenes + target_scenes)
+    samples = LogSamples(pack_scenes(train_scenes), config)
+    evals = {name: Evaluator(LogSamples(pack_scenes(s), config), renderer, args.eval_samples)
+             for name, s in (('pretrain', eval_scenes), ('target', target_scenes))}
+    print(f'{len(samples):,} training samples from {len(train_scenes)} scenes; constant-velocity '
+          f'ADE@3 s: pretrain {evals["pretrain"].cv_ade:.3f} m, target {evals["target"].cv_ade:.3f} m')
+
+    torch.manual_seed(args.seed)
+    model = build_student(config)
+    model.train()
+    optim = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
+    warmup = max(1, min(100, args.steps // 10))
+    sched = torch.optim.lr_scheduler.LambdaLR(optim, lambda k: min(1.0, (k + 1) / warmup) * 0.5 * (
+        1.0 + np.cos(np.pi * min(1.0, k / args.steps))))   # linear warm-up, cosine decay
+    step, rng = 0, np.random.default_rng(args.seed)
+    checkpoint = run / 'checkpoint.pt'
+    if checkpoint.exists():
+        state = torch.load(checkpoint, map_location='cpu', weights_only=True)
+        model.load_state_dict(state['model'])
+        optim.load_state_dict(state['optim'])
+        sched.load_state_dict(state['sched'])
+        step = state['step']
+        rng.bit_generator.state = state['rng']
+        torch.set_rng_state(state['torch_rng'])
+        print(f'resumed {run} at step {step}')
+
+    from opted_sim.atomic import write_atomic
+    from opted_teacher.ppo import write_log_row
+    from tqdm import tqdm
+
+    def save():
+        write_atomic(checkpoint, lambda f: torch.save(
+            {'model': model.state_dict(), 'optim': optim.state_dict(),
+             'sched': sched.state_dict(), 'step': step, 'rng': rng.bit_generator.state,
+             'torch_rng': torch.get_rng_state()}, f))
+        save_student(run / 'student.pt', model, {
+            'trained_on': args.scenes, 'steps': step, 'command': 'opted pretrain-student ' +
+            ' '.join(argv if argv is not None else sys.argv[1:])})
+
+    bar = tqdm(total=args.steps, initial=step, unit='step', desc=f'bc {args.student}')
+    started, running = time.perf_counter(), None
+    while step < args.steps:
+        rows = rng.integers(0, len(samples), args.batch)
+        obs, target = samples.batch(rows, renderer,
+                                    seed=int(rng.integers(2**31)) if args.randomize else None)
+        latent = model.encode(obs.frames)
+        loss = model.loss(latent, *measurements_to_tensors(obs),
+                          torch.as_tensor(target, dtype=torch.float32))
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        optim.step()
+        sched.step()
+        step += 1
+        running = loss.item() if running is None else 0.95 * running + 0.05 * loss.item()
+        bar.update(1)
+        bar.set_postfix(loss=f'{running:.4f}')
+        row = {'step': step, 'loss': loss.item(), 'lr': sched.get_last_lr()[0],
+               'ade_pretrain': '', 'ade_target': '', 'cv_pretrain': '', 'cv_target': ''}
+        if step % args.eval_every == 0 or step == args.steps:
+            for name, ev in evals.items():
+                row[f'ade_{name}'], row[f'cv_{name}'] = ev(model), ev.cv_ade
+            bar.write(f"step {step}: ADE@3s pretrain {row['ade_pretrain']:.3f} m "
+                      f"(CV {row['cv_pretrain']:.3f}), target {row['ade_target']:.3f} m "
+                      f"(CV {row['cv_target']:.3f})")
+            write_log_row(run / 'log.csv', row)
+            save()
+            plot_curve(run / 'log.csv', run / 'curve.png')
+        elif step % 10 == 0:
+            write_log_row(run / 'log.csv', row)
+    bar.close()
+    print(f'{step} steps; this session {time.perf_counter() - started:.0f} s; '
+          f'student: {run / "student.pt"}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,80 @@
+"""A camera student driving closed loop: render its cameras -> plan waypoints -> MPC -> command.
+
+`CameraStudentDriver` has the `act(sim)` interface of every vectorized policy, so
+`opted_sim.closed_loop.drive` scores a camera student exactly like the teacher. It keeps what the
+OPTED loop needs from the last step (`last`: observation, backbone latent, plan), so collection and
+evaluation run the very same code.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from opted_sim.control.mpc import MPCConfig, PlanError, TrackingMPC
+from opted_sim.render.interface import Renderer
+from opted_sim.simulator import Simulator
+from opted_student.models import measurements_to_tensors
+from opted_student.observation import CameraObservation, StudentObserver
+
+
+@dataclass(eq=False)
+class PlanStep:
+    obs: CameraObservation
+    latent: torch.Tensor      # (B, latent)
+    plan: np.ndarray          # (B, K, 2) m in base_link
+
+
+class CameraStudentDriver:
+    def __init__(self, model, renderer: Renderer, mpc_config: MPCConfig = MPCConfig(),
+                 seed: int | None = None):
+        self.model = model
+        cfg = model.config
+        self.times = np.asarray(cfg.times, np.float64)
+        self.observer = StudentObserver(renderer, [cfg.camera], cfg.frames, cfg.frame_stride)
+        self.mpc_config = mpc_config
+        self.mpc: TrackingMPC | None = None
+        self.rng = None if seed is None else np.random.default_rng(seed)
+        self._warm: list = []
+        self.fallbacks = 0
+        self.rejected = 0         # plans the controller refused (non-finite, too far, too fast)
+        self.last: PlanStep | None = None
+
+    def reset(self, batch: int):
+        self.observer.reset()
+        self._warm = [None] * batch
+
+    @torch.inference_mode()
+    def plan(self, sim: Simulator) -> PlanStep:
+        st = sim.state
+        obs = self.observer.observe(sim.bank, st.scene, st.t, st.ego, self.rng)
+        self.model.eval()
+        latent = self.model.encode(obs.frames)
+        plan = self.model.plan(latent, *measurements_to_tensors(obs)).double().numpy()
+        self.last = PlanStep(obs, latent.clone(), plan)
+        return self.last
+
+    def act(self, sim: Simulator):
+        step = self.plan(sim)
+        if self.mpc is None:
+            self.mpc = TrackingMPC(self.mpc_config, sim.config.vehicle)
+        if len(self._warm) != sim.num_envs:
+            self._warm = [None] * sim.num_envs
+        st = sim.state
+        actions = np.zeros((sim.num_envs, 2))
+        for i in range(sim.num_envs):
+            # The plan is in base_link at the current state: there the ego sits at the origin.
+            local = np.array([0.0, 0.0, 0.0, st.ego[i, 3], st.ego[i, 4], st.ego[i, 5]])
+            try:
+                result = self.mpc.solve(self.times, step.plan[i], local, self._warm[i])
+            except PlanError:
+                # A plan the controller refuses gets the safe command: brake, keep the wheel.
+                self.rejected += 1
+                self._warm[i] = None
+                actions[i] = (min(self.mpc_config.fallback_accel, 0.0), st.ego[i, 5])
+                continue
+            self._warm[i] = result.next_warm_start
+            self.fallbacks += int(result.status != 0)
+            actions[i] = (result.accel, result.steer)
+        return actions, np.zeros_like(actions)

@@ -1,0 +1,243 @@
+"""The camera students: a frozen-able image backbone and a planning decoder, kept apart.
+
+- `LTFStudent` (LTF-like): one front frame -> CNN latent; the decoder reads the latent, the ego's
+  speed and acceleration and the navigation command, and regresses 8 waypoints at 0.5 s.
+- `VaVAMStudent` (VaVAM-like): a short video (frame stack, early fusion) -> CNN latent; no speed
+  input; a flow-matching head whose velocity field is integrated with Euler steps from one fixed
+  noise sample (so inference is deterministic) to 6 waypoints at 0.5 s.
+
+Both expose `encode(frames) -> latent` (what a buffer caches when the backbone is frozen) and
+`plan(latent, speed, accel, command) -> waypoints (B, K, 2)` in metres, x forward, y left in
+`base_link`. Checkpoints are self-contained (config + tensors) and load with weights_only=True.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from opted_sim.render.camera import CameraSpec
+from opted_student.observation import CameraObservation
+
+FORMAT = 'opted-student-1'
+KINDS = ('ltf', 'vavam')
+# Waypoints are regressed in these units: metres / scale (x forward reaches ~80 m at 20 m/s).
+WAYPOINT_SCALE = (10.0, 2.0)
+
+
+@dataclass(frozen=True)
+class StudentConfig:
+    kind: str = field(default='ltf', metadata={'doc': "'ltf' (single frame + speed) or 'vavam' "
+                                                     "(video, flow matching)"})
+    waypoints: int = field(default=8, metadata={'doc': 'planned waypoints'})
+    spacing_s: float = field(default=0.5, metadata={'doc': 's between waypoints'})
+    frames: int = field(default=1, metadata={'doc': 'frames per observation (video context)'})
+    frame_stride: int = field(default=1, metadata={'doc': 'simulator steps between frames'})
+    width: int = field(default=32, metadata={'doc': 'channels of the first conv layer'})
+    latent: int = field(default=256, metadata={'doc': 'backbone latent size'})
+    hidden: int = field(default=256, metadata={'doc': 'decoder hidden width'})
+    flow_steps: int = field(default=10, metadata={'doc': 'Euler steps of the flow-matching head'})
+    camera: CameraSpec = CameraSpec()
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"StudentConfig.kind: '{self.kind}' is not one of {KINDS}")
+        if self.waypoints < 1 or self.frames < 1 or self.frame_stride < 1:
+            raise ValueError('StudentConfig: waypoints, frames and frame_stride must be >= 1')
+
+    @property
+    def times(self) -> np.ndarray:
+        return self.spacing_s * np.arange(1, self.waypoints + 1)
+
+
+def ltf_config(**kw) -> StudentConfig:
+    return StudentConfig(kind='ltf', waypoints=8, frames=1, **kw)
+
+
+def vavam_config(**kw) -> StudentConfig:
+    return StudentConfig(kind='vavam', waypoints=6, frames=4, frame_stride=2, **kw)
+
+
+def frames_to_tensor(frames: np.ndarray) -> torch.Tensor:
+    """(B, F, C, H, W, 3) uint8 -> (B, F * C * 3, H, W) float in [-1, 1] (early fusion)."""
+    x = torch.from_numpy(np.ascontiguousarray(frames))
+    b, f, c, h, w, _ = x.shape
+    x = x.permute(0, 1, 2, 5, 3, 4).reshape(b, f * c * 3, h, w)
+    return x.float().div_(127.5).sub_(1.0)
+
+
+class ConvBackbone(nn.Module):
+    """Five stride-2 convolutions (GroupNorm, GELU) and a linear map of the 1/32 feature grid: the
+    flattening keeps where in the image a feature lies, which a planner needs."""
+
+    def __init__(self, in_channels: int, width: int, latent: int, height: int, image_width: int):
+        super().__init__()
+        chans = [in_channels, width, int(width * 1.5), width * 2, width * 3, width * 4]
+        layers = []
+        for i in range(5):
+            k = 5 if i == 0 else 3
+            layers += [nn.Conv2d(chans[i], chans[i + 1], k, stride=2, padding=k // 2),
+                       nn.GroupNorm(math.gcd(8, chans[i + 1]), chans[i + 1]), nn.GELU()]
+        self.conv = nn.Sequential(*layers)
+        grid = math.ceil(height / 32) * math.ceil(image_width / 32)
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(chans[-1] * grid, latent), nn.GELU())
+
+    def forward(self, x):
+        return self.head(self.conv(x))
+
+
+def _one_hot(command: torch.Tensor) -> torch.Tensor:
+    return nn.functional.one_hot(command.long(), 3).float()
+
+
+class _Student(nn.Module):
+    def __init__(self, config: StudentConfig):
+        super().__init__()
+        self.config = config
+        cam = config.camera
+        self.backbone = ConvBackbone(3 * config.frames, config.width, config.latent,
+                                     cam.height_px, cam.width_px)
+        self.register_buffer('scale', torch.tensor(WAYPOINT_SCALE, dtype=torch.float32))
+        self.register_buffer('times', torch.tensor(config.times, dtype=torch.float32))
+
+    def encode(self, frames: np.ndarray | torch.Tensor) -> torch.Tensor:
+        x = frames if isinstance(frames, torch.Tensor) else frames_to_tensor(frames)
+        return self.backbone(x)
+
+    def freeze_backbone(self, frozen: bool = True):
+        for p in self.backbone.parameters():
+            p.requires_grad_(not frozen)
+        self.backbone.train(not frozen and self.training)
+
+    @property
+    def decoder_parameters(self):
+        return [p for n, p in self.named_parameters() if not n.startswith('backbone.')]
+
+    def forward(self, obs: CameraObservation) -> torch.Tensor:
+        """(B, K, 2) waypoints in metres."""
+        return self.plan(self.encode(obs.frames), *measurements_to_tensors(obs))
+
+
+def measurements_to_tensors(obs: CameraObservation):
+    return (torch.as_tensor(obs.speed, dtype=torch.float32),
+            torch.as_tensor(obs.accel, dtype=torch.float32),
+            torch.as_tensor(obs.command, dtype=torch.int64))
+
+
+class LTFStudent(_Student):
+    """The decoder regresses the plan's offset from driving on at the measured speed, straight
+    ahead (an inductive bias of ours: the constant-velocity plan is right to ~1 m at 3 s in
+    cruising traffic, so the network spends its capacity on the road ahead)."""
+
+    def __init__(self, config: StudentConfig = ltf_config()):
+        super().__init__(config)
+        k = config.waypoints
+        self.decoder = nn.Sequential(
+            nn.Linear(config.latent + 2 + 3, config.hidden), nn.GELU(),
+            nn.Linear(config.hidden, config.hidden), nn.GELU(),
+            nn.Linear(config.hidden, 2 * k))
+
+    def plan(self, latent, speed, accel, command):
+        measured = torch.stack([speed / 10.0, accel / 3.0], dim=1)
+        out = self.decoder(torch.cat([latent, measured, _one_hot(command)], dim=1))
+        prior = torch.zeros(latent.shape[0], self.config.waypoints, 2)
+        prior[..., 0] = speed[:, None] * self.times[None]
+        return prior + out.view(-1, self.config.waypoints, 2) * self.scale
+
+    def loss(self, latent, speed, accel, command, target, weights=None):
+        """Weighted L1 over waypoints (Eq. 3), in metres; weights as in `waypoint_weights`."""
+        return weighted_l1(self.plan(latent, speed, accel, command), target, weights)
+
+
+def waypoint_weights(weights, batch: int, k: int, dtype=torch.float32) -> torch.Tensor:
+    """(B, K) per-sample waypoint weights, each row summing to 1: None is uniform; (K,) is alpha_k
+    for every sample; (B, K) is alpha_k times a validity mask (rows that are all zero stay 0)."""
+    w = torch.ones(batch, k, dtype=dtype) if weights is None else \
+        torch.as_tensor(weights, dtype=dtype).expand(batch, k)
+    return w / w.sum(-1, keepdim=True).clamp_min(1e-12)
+
+
+def weighted_l1(pred, target, weights=None):
+    """Eq. (3): sum_k alpha_k |w_k - w*_k|_1, averaged over the batch."""
+    b, k = pred.shape[:2]
+    return ((pred - target).abs().sum(-1) * waypoint_weights(weights, b, k)).sum(-1).mean()
+
+
+def _time_embedding(t: torch.Tensor, size: int = 16) -> torch.Tensor:
+    freqs = torch.exp(torch.arange(size // 2, dtype=torch.float32) * (-math.log(100.0) / (size // 2)))
+    angles = t[:, None] * freqs[None] * 2 * math.pi
+    return torch.cat([angles.sin(), angles.cos()], dim=1)
+
+
+class VaVAMStudent(_Student):
+    """Flow matching (rectified flow): x_t = (1 - t) x_0 + t x_1, the net regresses x_1 - x_0;
+    inference integrates dx/dt = v(x, t) from the fixed sample x_0 = `noise` over t in [0, 1]."""
+
+    def __init__(self, config: StudentConfig = vavam_config()):
+        super().__init__(config)
+        k = config.waypoints
+        self.velocity = nn.Sequential(
+            nn.Linear(2 * k + 16 + config.latent + 3, config.hidden), nn.GELU(),
+            nn.Linear(config.hidden, config.hidden), nn.GELU(),
+            nn.Linear(config.hidden, 2 * k))
+        generator = torch.Generator().manual_seed(0)
+        self.register_buffer('noise', torch.randn(2 * k, generator=generator))
+
+    def _v(self, x, t, latent, command):
+        return self.velocity(torch.cat([x, _time_embedding(t), latent, _one_hot(command)], dim=1))
+
+    def plan(self, latent, speed=None, accel=None, command=None):
+        """speed and accel are not inputs of this student (VaVAM sees only video)."""
+        b = latent.shape[0]
+        x = self.noise.expand(b, -1).clone()
+        n = self.config.flow_steps
+        for i in range(n):
+            t = torch.full((b,), i / n)
+            x = x + self._v(x, t, latent, command) / n
+        return x.view(b, self.config.waypoints, 2) * self.scale
+
+    def loss(self, latent, speed, accel, command, target, weights=None):
+        """Flow-matching loss on the normalised target; `weights` (K,) weight the waypoints."""
+        b, k = target.shape[0], self.config.waypoints
+        x1 = (target / self.scale).reshape(b, 2 * k)
+        x0 = torch.randn_like(x1)
+        t = torch.rand(b)
+        xt = (1 - t[:, None]) * x0 + t[:, None] * x1
+        err = (self._v(xt, t, latent, command) - (x1 - x0)).pow(2).view(b, k, 2).sum(-1)
+        return (err * waypoint_weights(weights, b, k)).sum(-1).mean()
+
+
+def build_student(config: StudentConfig) -> _Student:
+    return (LTFStudent if config.kind == 'ltf' else VaVAMStudent)(config)
+
+
+def _config_from_dict(d: dict) -> StudentConfig:
+    d = dict(d)
+    d['camera'] = CameraSpec(**d['camera'])
+    return StudentConfig(**d)
+
+
+def save_student(path, model: _Student, extra: dict | None = None):
+    """Self-contained checkpoint (config + tensors), written atomically."""
+    from opted_sim.atomic import write_atomic
+    payload = {'format': FORMAT, 'config': dataclasses.asdict(model.config),
+               'state_dict': model.state_dict(), **(extra or {})}
+    write_atomic(path, lambda stream: torch.save(payload, stream))
+
+
+def load_student(path) -> tuple[_Student, dict]:
+    import pickle
+    try:
+        payload = torch.load(path, map_location='cpu', weights_only=True)
+    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as exc:
+        raise ValueError(f'{path}: not a readable student checkpoint: {exc}') from exc
+    if not isinstance(payload, dict) or payload.get('format') != FORMAT:
+        raise ValueError(f"{path}: not an OPTED student checkpoint (field 'format')")
+    model = build_student(_config_from_dict(payload['config']))
+    model.load_state_dict(payload['state_dict'])
+    model.eval()
+    return model, payload

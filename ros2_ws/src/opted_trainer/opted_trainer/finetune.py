@@ -1,0 +1,168 @@
+"""`scripts/opted finetune`: closed-loop post-training of a camera student (OPTED or a baseline).
+
+Methods: `opted` (Lambda labels from the frozen teacher at the student's own states), `bc` (the
+logged continuation at logged states, re-rendered), `road` (RoaD-style recovery targets at the
+student's states). A run folder holds args.json, checkpoint.pt (model, optimiser, buffer, rng;
+atomic, written every iteration), log.csv, curve.png and student.pt; re-running resumes. With
+--eval-scenes the student is scored closed loop before and after (eval.json).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from opted_sim.bank import BankConfig, pack_scenes
+from opted_sim.closed_loop import drive, evaluate
+from opted_sim.control.mpc import MPCConfig
+from opted_sim.metrics import write_json
+from opted_sim.paths import repo_root
+from opted_sim.render.rasterizer import Rasterizer
+from opted_sim.scenes.sources import load_scene_set
+from opted_sim.simulator import SimConfig, Simulator
+from opted_student.driver import CameraStudentDriver
+from opted_student.models import load_student, save_student
+from opted_trainer.opted import OptedConfig, OptedTrainer
+
+REPO = repo_root()
+DEFAULT_TEACHER = REPO / 'checkpoints' / 'teacher-attention' / 'teacher.pt'
+DEFAULT_STUDENT = REPO / 'checkpoints' / 'student-ltf' / 'student.pt'
+CONFIG_FLAGS = ('method', 'scenes_per_iteration', 'buffer_rollouts', 'epochs',
+                'updates_per_iteration', 'batch', 'lr', 'consumed_s', 'consumed_weight', 'seed')
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog='opted finetune', description=__doc__.splitlines()[0])
+    p.add_argument('--run-dir', type=Path, required=True, help='run folder (resumes if present)')
+    p.add_argument('--student', type=Path, default=DEFAULT_STUDENT, help='student checkpoint')
+    p.add_argument('--teacher', type=Path, default=DEFAULT_TEACHER, help='teacher checkpoint')
+    p.add_argument('--scenes', default='womd:train', help='training scene set')
+    p.add_argument('--eval-scenes', default='', help='score before and after on this set')
+    p.add_argument('--iterations', type=int, default=0,
+                   help='stop after this many iterations in total (0: all epochs)')
+    p.add_argument('--friction-circle', action='store_true', help='MPC friction circle')
+    p.add_argument('--threads', type=int, default=2)
+    defaults = OptedConfig()
+    for name in CONFIG_FLAGS:
+        f = next(x for x in dataclasses.fields(OptedConfig) if x.name == name)
+        p.add_argument('--' + name.replace('_', '-'), type=type(getattr(defaults, name)),
+                       default=getattr(defaults, name), help=f.metadata.get('doc'),
+                       **({'choices': ('opted', 'bc', 'road')} if name == 'method' else {}))
+    return p
+
+
+def make_labeller(teacher_path: Path, bank, horizon_steps: int):
+    from opted_teacher.lambda_labeller import Lambda, TorchTeacher
+    from opted_teacher.policy import load_teacher
+    teacher, payload = load_teacher(teacher_path)
+    sim = payload.get('sim_config', {})
+    config = SimConfig(max_agents=int(sim.get('max_agents', 63)),
+                       max_roads=int(sim.get('max_roads', 200)))
+    return Lambda(Simulator(bank, 1, config), TorchTeacher(teacher), horizon_steps)
+
+
+def score(model, renderer, scenes_spec: str, mpc: MPCConfig) -> dict:
+    bank = pack_scenes(load_scene_set(scenes_spec))
+    return evaluate(drive(bank, CameraStudentDriver(model, renderer, mpc)))
+
+
+def plot_curve(log: Path, png: Path):
+    import csv
+
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    rows = list(csv.DictReader(open(log)))
+    if not rows:
+        return
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ep = [int(r['episodes']) for r in rows]
+    ax.plot(ep, [float(r['loss_first']) for r in rows], label='first step of iteration')
+    ax.plot(ep, [float(r['loss_last']) for r in rows], label='last step')
+    ax.set_xlabel('closed-loop episodes')
+    ax.set_ylabel('decoder loss on the buffer')
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    tmp = png.with_suffix('.tmp.png')
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(png)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    torch.set_num_threads(args.threads)
+    config = OptedConfig(**{k: getattr(args, k) for k in CONFIG_FLAGS})
+    run = args.run_dir
+    run.mkdir(parents=True, exist_ok=True)
+    settings = {'student': str(args.student), 'teacher': str(args.teacher), 'scenes': args.scenes,
+                'friction_circle': args.friction_circle, **dataclasses.asdict(config)}
+    settings_path = run / 'args.json'
+    if settings_path.exists():
+        before = json.loads(settings_path.read_text())
+        for key, value in settings.items():
+            if before.get(key) != value:
+                print(f'finetune: {run} was started with {key}={before.get(key)!r}, not '
+                      f'{value!r}; use another --run-dir', file=sys.stderr)
+                return 2
+    else:
+        settings_path.write_text(json.dumps(settings, indent=1))
+
+    model, payload = load_student(args.student)
+    scenes = load_scene_set(args.scenes)
+    eval_scenes = load_scene_set(args.eval_scenes) if args.eval_scenes else []
+    renderer = Rasterizer(scenes + eval_scenes)
+    bank = pack_scenes(scenes, BankConfig())
+    labeller = make_labeller(args.teacher, bank, config.label_horizon_steps) \
+        if config.method == 'opted' else None
+    mpc = MPCConfig(friction_circle=args.friction_circle)
+    trainer = OptedTrainer(model, CameraStudentDriver(model, renderer, mpc), labeller, bank,
+                           config)
+    checkpoint = run / 'checkpoint.pt'
+    results = json.loads((run / 'eval.json').read_text()) if (run / 'eval.json').exists() else {}
+    if checkpoint.exists():
+        trainer.restore(checkpoint)
+        print(f'resumed {run} at iteration {trainer.iteration} ({trainer.episodes} episodes)')
+    elif args.eval_scenes:
+        results['before'] = score(model, renderer, args.eval_scenes, mpc)
+        print(f"before: scene score {results['before']['scene_score']:.3f} on {args.eval_scenes}")
+        write_json(run / 'eval.json', results)
+    total = trainer.total_iterations if not args.iterations else min(args.iterations,
+                                                                     trainer.total_iterations)
+    from opted_teacher.ppo import write_log_row
+    from tqdm import tqdm
+    bar = tqdm(total=total, initial=trainer.iteration, unit='it', desc=f'{config.method}')
+    started = time.perf_counter()
+    while trainer.iteration < total:
+        stats = trainer.train_iteration()
+        write_log_row(run / 'log.csv', stats)
+        trainer.save(checkpoint)
+        save_student(run / 'student.pt', model, {
+            'finetuned_from': str(args.student), 'method': config.method,
+            'trained_on': args.scenes, 'episodes': trainer.episodes})
+        plot_curve(run / 'log.csv', run / 'curve.png')
+        bar.update(1)
+        bar.set_postfix(loss=f"{stats['loss_last']:.3f}", label_s=f"{stats['label_s']:.1f}")
+    bar.close()
+    wall = time.perf_counter() - started
+    if args.eval_scenes and trainer.iteration >= total and 'after' not in results:
+        results['after'] = score(model, renderer, args.eval_scenes, mpc)
+        results['episodes'] = trainer.episodes
+        write_json(run / 'eval.json', results)
+    for key in ('before', 'after'):
+        if key in results:
+            print(f"{key}: scene score {results[key]['scene_score']:.3f}, km/infr "
+                  f"{results[key]['km_per_infraction']:.2f} on {args.eval_scenes}")
+    print(f'{trainer.iteration} iterations, {trainer.episodes} episodes; this session {wall:.0f} s;'
+          f' student: {run / "student.pt"}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

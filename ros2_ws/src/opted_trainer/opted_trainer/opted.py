@@ -1,0 +1,301 @@
+"""The OPTED loop (paper Section III-C) as a pure core: the trainer node and the experiments call it.
+
+One iteration:
+1. collect: the student drives `scenes_per_iteration` scenes closed loop, batched (render its
+   camera -> plan -> MPC -> simulator step, 10 Hz, from the first log step to the log's end);
+2. label: at every visited state Lambda syncs the frozen teacher to that state and rolls it out;
+   its positions at the student's waypoint times are the labels (taken at collection time);
+3. store: each episode's backbone latents (the backbone is frozen), measurements, command and
+   labels go into a FIFO buffer of the `buffer_rollouts` most recent episodes;
+4. update: `updates_per_iteration` minibatch steps on the planning decoder only, with the
+   student's own loss (LTF: Eq. 3 weighted L1; VaVAM: its flow-matching loss) on the labels.
+
+Loss weights alpha_k (`horizon_weights`): the MPC tracks 2 s ahead (20 steps of 0.1 s, tracking
+from 1 s), so the waypoints it consumes, t <= 2 s, weigh `consumed_weight` times the later ones;
+then each row is normalised over its valid waypoints. The baselines reuse collection, buffer and
+update, and differ only in the targets: `bc` trains on the logged continuation at the logged
+states (open loop, re-rendered), `road` on RoaD-style recovery trajectories at the student's own
+states (`recovery_targets`).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from opted_sim.atomic import write_atomic
+from opted_sim.bank import SceneBank
+from opted_sim.simulator import SimConfig, Simulator
+from opted_student.data import to_local
+from opted_student.driver import CameraStudentDriver
+from opted_student.models import measurements_to_tensors
+
+METHODS = ('opted', 'bc', 'road')
+
+
+@dataclass(frozen=True)
+class OptedConfig:
+    method: str = field(default='opted', metadata={'doc': "'opted', 'bc' or 'road'"})
+    scenes_per_iteration: int = field(default=32, metadata={'doc': 'episodes collected per iteration'})
+    buffer_rollouts: int = field(default=512, metadata={'doc': 'FIFO capacity, episodes'})
+    epochs: int = field(default=2, metadata={'doc': 'passes over the training scenes'})
+    updates_per_iteration: int = field(default=40, metadata={'doc': 'decoder steps per iteration'})
+    batch: int = field(default=256, metadata={'doc': 'states per decoder step'})
+    lr: float = field(default=3e-4, metadata={'doc': 'AdamW learning rate of the decoder'})
+    consumed_s: float = field(default=2.0, metadata={'doc': 's, waypoints the MPC consumes'})
+    consumed_weight: float = field(default=2.0, metadata={
+        'doc': 'alpha_k ratio of consumed waypoints to later ones'})
+    road_threshold_m: float = field(default=3.0, metadata={
+        'doc': 'm, RoaD-recovery: plan deviation from the log that triggers a recovery'})
+    road_blend_s: float = field(default=2.0, metadata={
+        'doc': 's, RoaD-recovery: the recovery joins the log over this time'})
+    label_horizon_steps: int = field(default=40, metadata={'doc': 'Lambda rollout steps (4 s)'})
+    seed: int = field(default=0, metadata={'doc': 'scene order and minibatch seed'})
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"OptedConfig.method: '{self.method}' is not one of {METHODS}")
+
+
+def horizon_weights(times: np.ndarray, consumed_s: float, consumed_weight: float) -> np.ndarray:
+    """(K,) alpha_k, summing to 1: `consumed_weight` for t <= consumed_s, 1 beyond."""
+    w = np.where(np.asarray(times) <= consumed_s + 1e-9, consumed_weight, 1.0)
+    return w / w.sum()
+
+
+def recovery_targets(plan: np.ndarray, log: np.ndarray, times: np.ndarray, threshold_m: float,
+                     blend_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """RoaD-recovery targets at B student states (all in base_link of the state).
+
+    plan: (B, K, 2) the student's prediction; log: (B, K, 2) the logged continuation at the same
+    times (from the log position nearest the state). Where the plan departs from the log by more
+    than `threshold_m` at some waypoint, the target is the plan blended linearly onto the log over
+    the first `blend_s` seconds, w(t) = min(t / blend_s, 1): target = (1 - w) plan + w log; else
+    it is the log. Returns (targets, recovering (B,) bool).
+    """
+    recovering = np.linalg.norm(plan - log, axis=-1).max(axis=1) > threshold_m
+    w = np.minimum(np.asarray(times) / blend_s, 1.0)[None, :, None]
+    blended = (1.0 - w) * plan + w * log
+    return np.where(recovering[:, None, None], blended, log), recovering
+
+
+class RolloutBuffer:
+    """FIFO of the most recent episodes (oldest evicted first), persisted atomically."""
+
+    FIELDS = ('latent', 'speed', 'accel', 'command', 'target', 'valid')
+
+    def __init__(self, capacity: int):
+        if capacity < 1:
+            raise ValueError('RolloutBuffer: capacity must be >= 1')
+        self.capacity = capacity
+        self.rollouts: list[dict[str, torch.Tensor]] = []
+        self.added = 0          # episodes ever added (ids of the kept ones: added - len .. added)
+
+    def add(self, rollout: dict[str, torch.Tensor]):
+        missing = [f for f in self.FIELDS if f not in rollout]
+        if missing:
+            raise ValueError(f'RolloutBuffer.add: rollout lacks {missing}')
+        n = len(rollout['latent'])
+        if any(len(rollout[f]) != n for f in self.FIELDS):
+            raise ValueError('RolloutBuffer.add: fields of a rollout differ in length')
+        self.rollouts.append({f: rollout[f] for f in self.FIELDS})
+        self.added += 1
+        if len(self.rollouts) > self.capacity:
+            self.rollouts.pop(0)
+
+    def __len__(self) -> int:
+        return len(self.rollouts)
+
+    @property
+    def states(self) -> int:
+        return sum(len(r['latent']) for r in self.rollouts)
+
+    def sample(self, batch: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        """`batch` states drawn uniformly from all states in the buffer."""
+        cat = {f: torch.cat([r[f] for r in self.rollouts]) for f in self.FIELDS}
+        rows = torch.from_numpy(rng.integers(0, len(cat['latent']), batch))
+        return {f: v[rows] for f, v in cat.items()}
+
+    def state_dict(self) -> dict:
+        return {'capacity': self.capacity, 'added': self.added, 'rollouts': self.rollouts}
+
+    def load_state_dict(self, state: dict):
+        self.capacity, self.added = int(state['capacity']), int(state['added'])
+        self.rollouts = [dict(r) for r in state['rollouts']]
+
+
+def _fill_invalid(target: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Invalid waypoints take the last valid one before them (their loss weight is 0 anyway)."""
+    out = target.copy()
+    for k in range(1, target.shape[1]):
+        bad = ~valid[:, k]
+        out[bad, k] = out[bad, k - 1]
+    return out
+
+
+def logged_continuation(bank: SceneBank, sim: Simulator, scenes: np.ndarray, steps: np.ndarray,
+                        times: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The log's rear-axle positions `times` after each state's log step, in base_link of `pose`;
+    valid False beyond the log."""
+    dt = sim.config.dt
+    offs = np.rint(np.asarray(times) / dt).astype(np.int64)
+    last = bank.num_steps[scenes] - 1
+    tgt = steps[:, None] + offs[None]
+    valid = tgt <= last[:, None]
+    valid &= bank.agent_valid[bank.ego_agent[scenes][:, None], np.minimum(tgt, last[:, None])]
+    xy = np.stack([sim.log_ego_state(scenes, np.minimum(tgt[:, k], last))[:, :2]
+                   for k in range(len(offs))], axis=1)
+    return to_local(pose, xy), valid
+
+
+def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.ndarray,
+            config: OptedConfig, sim_config: SimConfig = SimConfig()) -> tuple[list[dict], dict]:
+    """Drive scenes `rows` of `bank` closed loop with the student, labelling every visited state.
+
+    labeller: an `opted_teacher.lambda_labeller.Lambda` over the same bank (used by 'opted').
+    Returns one rollout dict per scene (tensors over its labelled steps) and collection stats.
+    """
+    import time
+    times = driver.times
+    sim = Simulator(bank, len(rows), sim_config)
+    sim.reset(rows)
+    driver.reset(len(rows))
+    steps = int(bank.num_steps[rows].max())
+    parts: list[list[dict]] = [[] for _ in rows]
+    label_s = recovering = 0.0
+    states = 0
+    started = time.perf_counter()
+    for t in range(steps - 1):
+        st = sim.state
+        if config.method == 'bc':
+            # Behaviour cloning sees the logged states only: the ego is put back on its log.
+            t_log = np.minimum(st.t, bank.num_steps[st.scene] - 1)
+            sim.set_ego_state(np.arange(len(rows)), st.scene, t_log,
+                              sim.log_ego_state(st.scene, t_log), reset_episode=False)
+            st = sim.state
+        live = np.nonzero(st.t < bank.num_steps[st.scene] - 1)[0]
+        actions, _ = driver.act(sim)
+        step = driver.last
+        if len(live):
+            scenes, tsteps, ego = st.scene[live], st.t[live], st.ego[live]
+            t0 = time.perf_counter()
+            if config.method == 'opted':
+                labels = labeller.label(scenes, tsteps, ego, times)
+                target, valid = labels.waypoints, labels.valid
+            else:
+                target, valid = logged_continuation(bank, sim, scenes, tsteps, times, ego)
+                if config.method == 'road':
+                    target, rec = recovery_targets(step.plan[live], target, times,
+                                                   config.road_threshold_m, config.road_blend_s)
+                    recovering += float(rec.sum())
+            label_s += time.perf_counter() - t0
+            target = _fill_invalid(target, valid)
+            obs = step.obs
+            for j, i in enumerate(live):
+                parts[i].append({'latent': step.latent[i], 'speed': obs.speed[i],
+                                 'accel': obs.accel[i], 'command': obs.command[i],
+                                 'target': target[j], 'valid': valid[j]})
+            states += len(live)
+        sim.step(actions)
+    rollouts = []
+    for p in parts:
+        if p:
+            rollouts.append({
+                'latent': torch.stack([q['latent'] for q in p]).float(),
+                'speed': torch.tensor(np.array([q['speed'] for q in p]), dtype=torch.float32),
+                'accel': torch.tensor(np.array([q['accel'] for q in p]), dtype=torch.float32),
+                'command': torch.tensor(np.array([q['command'] for q in p]), dtype=torch.int64),
+                'target': torch.tensor(np.array([q['target'] for q in p]), dtype=torch.float32),
+                'valid': torch.tensor(np.array([q['valid'] for q in p]), dtype=torch.bool)})
+    total = time.perf_counter() - started
+    return rollouts, {'states': states, 'collect_s': total - label_s, 'label_s': label_s,
+                      'recovering_fraction': recovering / max(states, 1)}
+
+
+def update(model, optimiser, buffer: RolloutBuffer, config: OptedConfig,
+           rng: np.random.Generator) -> list[float]:
+    """Decoder steps on minibatches of the buffer; returns the loss of each step."""
+    alpha = torch.as_tensor(horizon_weights(model.config.times, config.consumed_s,
+                                            config.consumed_weight), dtype=torch.float32)
+    model.train()
+    losses = []
+    for _ in range(config.updates_per_iteration):
+        b = buffer.sample(config.batch, rng)
+        weights = alpha[None] * b['valid'].float()
+        loss = model.loss(b['latent'], b['speed'], b['accel'], b['command'], b['target'], weights)
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.decoder_parameters, 1.0)
+        optimiser.step()
+        losses.append(loss.item())
+    model.eval()
+    return losses
+
+
+@torch.no_grad()
+def buffer_loss(model, buffer: RolloutBuffer, config: OptedConfig) -> float:
+    """The decoder's loss on every state of the buffer (deterministic for LTF)."""
+    alpha = torch.as_tensor(horizon_weights(model.config.times, config.consumed_s,
+                                            config.consumed_weight), dtype=torch.float32)
+    cat = {f: torch.cat([r[f] for r in buffer.rollouts]) for f in RolloutBuffer.FIELDS}
+    torch.manual_seed(0)
+    return float(model.loss(cat['latent'], cat['speed'], cat['accel'], cat['command'],
+                            cat['target'], alpha[None] * cat['valid'].float()))
+
+
+class OptedTrainer:
+    """Iterations over the training scenes (shuffled per epoch, seeded); resumable."""
+
+    def __init__(self, model, driver: CameraStudentDriver, labeller, bank: SceneBank,
+                 config: OptedConfig, sim_config: SimConfig = SimConfig()):
+        self.model, self.driver, self.labeller, self.bank = model, driver, labeller, bank
+        self.config, self.sim_config = config, sim_config
+        model.freeze_backbone(True)
+        self.optimiser = torch.optim.AdamW(model.decoder_parameters, lr=config.lr,
+                                           weight_decay=1e-4)
+        self.buffer = RolloutBuffer(config.buffer_rollouts)
+        self.rng = np.random.default_rng(config.seed)
+        self.iteration, self.episodes = 0, 0
+        order = np.random.default_rng(config.seed).permutation
+        self.schedule = np.concatenate([order(bank.num_scenes) for _ in range(config.epochs)])
+
+    @property
+    def total_iterations(self) -> int:
+        return -(-len(self.schedule) // self.config.scenes_per_iteration)
+
+    def train_iteration(self) -> dict:
+        import time
+        k = self.config.scenes_per_iteration
+        rows = self.schedule[self.iteration * k:(self.iteration + 1) * k]
+        rollouts, stats = collect(self.driver, self.labeller, self.bank, rows, self.config,
+                                  self.sim_config)
+        for r in rollouts:
+            self.buffer.add(r)
+        t0 = time.perf_counter()
+        losses = update(self.model, self.optimiser, self.buffer, self.config, self.rng)
+        stats['update_s'] = time.perf_counter() - t0
+        self.iteration += 1
+        self.episodes += len(rows)
+        return {'iteration': self.iteration, 'episodes': self.episodes, **stats,
+                'loss_first': losses[0], 'loss_last': losses[-1],
+                'buffer_rollouts': len(self.buffer), 'buffer_states': self.buffer.states}
+
+    def save(self, path: Path):
+        write_atomic(path, lambda f: torch.save({
+            'model': self.model.state_dict(), 'optimiser': self.optimiser.state_dict(),
+            'buffer': self.buffer.state_dict(), 'iteration': self.iteration,
+            'episodes': self.episodes, 'rng': self.rng.bit_generator.state,
+            'config': dataclasses.asdict(self.config)}, f))
+
+    def restore(self, path: Path):
+        state = torch.load(path, map_location='cpu', weights_only=True)
+        if state['config'] != dataclasses.asdict(self.config):
+            raise ValueError(f'{path}: the run was started with another OptedConfig')
+        self.model.load_state_dict(state['model'])
+        self.optimiser.load_state_dict(state['optimiser'])
+        self.buffer.load_state_dict(state['buffer'])
+        self.iteration, self.episodes = state['iteration'], state['episodes']
+        self.rng.bit_generator.state = state['rng']

@@ -1,0 +1,104 @@
+"""The OPTED loop's core: FIFO buffer, loss weights, RoaD-recovery targets, one real iteration."""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from hand_scenes import scene_with
+from opted_sim.bank import pack_scenes
+from opted_sim.render.camera import CameraSpec
+from opted_sim.render.rasterizer import Rasterizer
+from opted_sim.simulator import Simulator
+from opted_student.driver import CameraStudentDriver
+from opted_student.models import build_student, ltf_config, weighted_l1
+from opted_teacher.lambda_labeller import Lambda, LogReplayTeacher
+from opted_trainer.opted import (OptedConfig, OptedTrainer, RolloutBuffer, buffer_loss,
+                                 horizon_weights, recovery_targets)
+
+
+def _rollout(tag: float, n: int = 3, k: int = 8, latent: int = 4):
+    return {'latent': torch.full((n, latent), tag), 'speed': torch.zeros(n),
+            'accel': torch.zeros(n), 'command': torch.ones(n, dtype=torch.int64),
+            'target': torch.zeros(n, k, 2), 'valid': torch.ones(n, k, dtype=torch.bool)}
+
+
+def test_buffer_evicts_oldest_first_and_round_trips():
+    buf = RolloutBuffer(capacity=3)
+    for tag in range(5):
+        buf.add(_rollout(float(tag)))
+    assert len(buf) == 3 and buf.added == 5 and buf.states == 9
+    assert [float(r['latent'][0, 0]) for r in buf.rollouts] == [2.0, 3.0, 4.0]
+    sample = buf.sample(64, np.random.default_rng(0))
+    assert set(sample['latent'][:, 0].tolist()) <= {2.0, 3.0, 4.0}
+    again = RolloutBuffer(1)
+    again.load_state_dict(buf.state_dict())
+    assert again.capacity == 3 and [float(r['latent'][0, 0]) for r in again.rollouts] == [2, 3, 4]
+    with pytest.raises(ValueError, match='lacks'):
+        buf.add({'latent': torch.zeros(2, 4)})
+
+
+def test_horizon_weights_and_their_use_in_the_loss():
+    times = 0.5 * np.arange(1, 9)
+    w = horizon_weights(times, consumed_s=2.0, consumed_weight=2.0)
+    # four consumed waypoints at weight 2, four later ones at 1: 2 / 12 and 1 / 12
+    assert w == pytest.approx([2 / 12] * 4 + [1 / 12] * 4)
+    pred = torch.zeros(1, 8, 2)
+    target = torch.zeros(1, 8, 2)
+    target[0, 0] = torch.tensor([3.0, 4.0])     # L1 error 7 on the first waypoint only
+    assert float(weighted_l1(pred, target, torch.as_tensor(w))) == pytest.approx(7 * 2 / 12)
+    # an invalid waypoint gets weight 0 and the row renormalises over the rest
+    valid = torch.ones(1, 8)
+    valid[0, 0] = 0.0
+    assert float(weighted_l1(pred, target, torch.as_tensor(w)[None] * valid)) == 0.0
+
+
+def test_recovery_target_is_the_hand_computed_interpolation():
+    times = 0.5 * np.arange(1, 9)
+    log = np.stack([10.0 * times, np.zeros(8)], -1)[None].repeat(2, 0)
+    plan = log.copy()
+    plan[0, :, 1] = 4.0            # 4 m to the left of the log: a recovery (> 3 m)
+    plan[1, :, 1] = 1.0            # 1 m: follow the log
+    target, recovering = recovery_targets(plan, log, times, threshold_m=3.0, blend_s=2.0)
+    assert recovering.tolist() == [True, False]
+    # w(t) = min(t / 2, 1): at 0.5 s a quarter of the way onto the log, from 2 s on the log
+    assert target[0, :, 1] == pytest.approx([3.0, 2.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    assert target[0, :, 0] == pytest.approx(log[0, :, 0])
+    assert target[1] == pytest.approx(log[1])
+
+
+def test_one_small_iteration_improves_the_decoder_on_its_own_buffer():
+    torch.manual_seed(0)
+    scenes = [dataclasses.replace(scene_with([(30.0, 3.5, 0.0, 4.5, 2.0)], ego_speed=8.0,
+                                             steps=31), scene_id='opted#a'),
+              dataclasses.replace(scene_with([], ego_speed=5.0, steps=31), scene_id='opted#b')]
+    bank = pack_scenes(scenes)
+    cam = CameraSpec(width_px=64, height_px=32)
+    model = build_student(ltf_config(width=8, latent=32, hidden=64, camera=cam))
+    labeller = Lambda(Simulator(bank, 1), LogReplayTeacher(), horizon_steps=40)
+    config = OptedConfig(scenes_per_iteration=2, updates_per_iteration=60, batch=64, lr=3e-3,
+                         epochs=1)
+    trainer = OptedTrainer(model, CameraStudentDriver(model, Rasterizer(scenes)), labeller, bank,
+                           config)
+    backbone = [p.clone() for p in model.backbone.parameters()]
+    stats = trainer.train_iteration()
+    # the buffer holds both episodes; re-score the loss on all of it after the update, then
+    # compare with the untrained decoder on the same buffer
+    assert len(trainer.buffer) == 2 and stats['states'] == trainer.buffer.states > 0
+    after = buffer_loss(model, trainer.buffer, config)
+    before = buffer_loss(_initial_decoder(model, cam), trainer.buffer, config)
+    assert after < 0.6 * before, (before, after)
+    # the backbone stayed frozen: only the decoder learned
+    assert all(torch.equal(a, b) for a, b in zip(backbone, model.backbone.parameters()))
+    # labels are the teacher's (here the log's actions) from the student's state: at the first
+    # step the student is still on its log at 8 m/s, so the first waypoint lies 4 m ahead
+    assert float(trainer.buffer.rollouts[0]['target'][0, 0, 0]) == pytest.approx(4.0, abs=0.2)
+    assert float(trainer.buffer.rollouts[0]['speed'][0]) == pytest.approx(8.0, abs=0.1)
+
+
+def _initial_decoder(trained, cam):
+    """The same student as before any update (seed 0), with the trained (frozen) backbone."""
+    torch.manual_seed(0)
+    model = build_student(ltf_config(width=8, latent=32, hidden=64, camera=cam))
+    model.backbone.load_state_dict(trained.backbone.state_dict())
+    return model
