@@ -102,3 +102,49 @@ def _initial_decoder(trained, cam):
     model = build_student(ltf_config(width=8, latent=32, hidden=64, camera=cam))
     model.backbone.load_state_dict(trained.backbone.state_dict())
     return model
+
+
+def test_forward_kl_matches_hand_computed_values():
+    from opted_trainer.opted_action import forward_kl
+    zero = torch.zeros(1, 2)
+    assert float(forward_kl(zero, zero, zero, zero)) == 0.0
+    # unit variances, means 1 apart in both dims: 0.5 per dimension
+    assert float(forward_kl(zero, zero, torch.ones(1, 2), zero)) == pytest.approx(1.0)
+    # same mean, student std 2, teacher std 1: log 2 + 1/8 - 1/2 per dimension
+    expected = 2 * (np.log(2.0) + 1 / 8 - 0.5)
+    assert float(forward_kl(zero, zero, zero, torch.full((1, 2), np.log(2.0)))) == \
+        pytest.approx(expected)
+
+
+def test_action_opted_iteration_moves_the_student_towards_the_teacher():
+    from opted_teacher.policy import TeacherConfig, build_teacher
+    from opted_trainer.opted_action import ActionOptedTrainer, forward_kl, _policy, OBS_KEYS
+    from opted_sim.simulator import SimConfig
+    torch.manual_seed(0)
+    scenes = [dataclasses.replace(scene_with([(30.0, 3.5, 0.0, 4.5, 2.0)], ego_speed=8.0,
+                                             steps=31), scene_id='act#a'),
+              dataclasses.replace(scene_with([], ego_speed=5.0, steps=31), scene_id='act#b')]
+    bank = pack_scenes(scenes)
+    teacher = build_teacher(TeacherConfig(width=16, init_log_std=-0.5))
+    with torch.no_grad():   # a teacher whose actions depend on the state (the head is zero-init)
+        torch.nn.init.normal_(teacher.mean.weight, std=0.5)
+        teacher.mean.bias.copy_(torch.tensor([0.5, -0.3]))
+    student = build_teacher(TeacherConfig(width=16, init_log_std=-0.5))
+    config = OptedConfig(scenes_per_iteration=2, updates_per_iteration=80, batch=64, lr=3e-3,
+                         epochs=1)
+    trainer = ActionOptedTrainer(student, teacher, bank, config,
+                                 SimConfig(max_agents=8, max_roads=16))
+    rollouts, stats = trainer.collect(np.array([0, 1]))
+    for r in rollouts:
+        trainer.buffer.add(r)
+
+    def buffer_kl():
+        cat = {f: torch.cat([r[f] for r in trainer.buffer.rollouts]) for f in trainer.buffer.FIELDS}
+        with torch.no_grad():
+            mean, log_std = _policy(student, {k: cat['obs.' + k] for k in OBS_KEYS})
+            return float(forward_kl(cat['teacher_mean'], cat['teacher_log_std'], mean,
+                                    log_std).mean())
+
+    before = buffer_kl()
+    trainer.update()
+    assert stats['states'] == 2 * 30 and buffer_kl() < 0.3 * before

@@ -151,7 +151,223 @@ def table1(argv=None) -> int:
     return 0
 
 
-EXPERIMENTS = {'table1': table1}
+def _score_action_policy(model, bank, sim_config) -> float:
+    from opted_sim.closed_loop import drive, evaluate
+    from opted_teacher.lambda_labeller import TorchTeacher
+    return float(evaluate(drive(bank, TorchTeacher(model.eval()), sim_config))['scene_score'])
+
+
+def _first_reaching(curve: list[tuple[int, float]], bar: float):
+    return next((ep for ep, sc in curve if sc >= bar), None)
+
+
+def sample_efficiency(argv=None) -> int:
+    p = argparse.ArgumentParser(prog='opted experiment sample-efficiency',
+                                description='scene score against closed-loop training episodes '
+                                            'for OPTED and RLFT from the same BC action student')
+    p.add_argument('--student', default=str(REPO / 'checkpoints' / 'student-action' / 'student.pt'))
+    p.add_argument('--teacher', default=str(REPO / 'checkpoints' / 'teacher-attention' /
+                                            'teacher.pt'))
+    p.add_argument('--scenes', default='gen:target:2000:1', help='training scenes')
+    p.add_argument('--eval-scenes', default='gen:target:200:1000', help='held-out scenes')
+    p.add_argument('--opted-iterations', type=int, default=60, help='32 episodes each')
+    p.add_argument('--opted-eval-every', type=int, default=5)
+    p.add_argument('--rlft-iterations', type=int, default=150,
+                   help='PPO iterations (256 envs x 32 steps each)')
+    p.add_argument('--rlft-eval-every', type=int, default=10)
+    p.add_argument('--out', default='sample_efficiency')
+    args = p.parse_args(argv)
+    from opted_sim.bank import BankConfig
+    from opted_sim.rewards import DenseRouteReward
+    from opted_sim.scenes.sources import load_scene_set
+    from opted_sim.simulator import SimConfig, Simulator
+    from opted_teacher.policy import load_teacher
+    from opted_teacher.ppo import PPOConfig, PPOTrainer
+    from opted_trainer.opted import OptedConfig
+    from opted_trainer.opted_action import ActionOptedTrainer
+    torch.set_num_threads(2)
+    started = time.perf_counter()
+    student, payload = load_teacher(args.student)
+    teacher, tpayload = load_teacher(args.teacher)
+    sim_cfg = payload.get('sim_config', {})
+    sim_config = SimConfig(max_agents=int(sim_cfg.get('max_agents', 32)),
+                           max_roads=int(sim_cfg.get('max_roads', 64)))
+    cells = BankConfig(cell_segments=max(sim_config.max_roads, 16))
+    bank = pack_scenes(load_scene_set(args.scenes, progress=True), cells)
+    eval_bank = pack_scenes(load_scene_set(args.eval_scenes), cells)
+    teacher_score = _score_action_policy(teacher, eval_bank, sim_config)
+    base_score = _score_action_policy(student, eval_bank, sim_config)
+    print(f'teacher {teacher_score:.3f}, BC student {base_score:.3f} on {args.eval_scenes}')
+    # OPTED: the teacher labels the student's own states; all parameters updated (forward KL)
+    model, _ = load_teacher(args.student)
+    opted = ActionOptedTrainer(model, teacher, bank, OptedConfig(
+        scenes_per_iteration=32, updates_per_iteration=40, batch=256, lr=3e-4, epochs=1),
+        sim_config)
+    opted_curve = [(0, base_score)]
+    for _ in range(args.opted_iterations):
+        stats = opted.train_iteration()
+        if opted.iteration % args.opted_eval_every == 0:
+            opted_curve.append((opted.episodes, _score_action_policy(model, eval_bank,
+                                                                      sim_config)))
+            print(f'OPTED {opted.episodes} episodes: score {opted_curve[-1][1]:.3f} '
+                  f'(KL {stats["loss_last"]:.4f})')
+    # RLFT: PPO continued from the same BC student with the teacher's configuration
+    ppo_config = PPOConfig(num_envs=256, rollout_steps=32, lr=3e-4, epochs=1, minibatches=4)
+    ppo = PPOTrainer(Simulator(bank, 256, sim_config), DenseRouteReward(), ppo_config,
+                     student.config)
+    ppo.model.load_state_dict(student.state_dict())
+    rlft_curve = [(0, base_score)]
+    for _ in range(args.rlft_iterations):
+        ppo.train_iteration()
+        if ppo.iteration % args.rlft_eval_every == 0:
+            rlft_curve.append((len(ppo.finished_returns),
+                               _score_action_policy(ppo.model, eval_bank, sim_config)))
+            print(f'RLFT {rlft_curve[-1][0]} episodes ({ppo.env_steps:,} steps): score '
+                  f'{rlft_curve[-1][1]:.3f}')
+    bar = 0.95 * teacher_score
+    reach = {'OPTED': _first_reaching(opted_curve, bar), 'RLFT': _first_reaching(rlft_curve, bar)}
+    wall = time.perf_counter() - started
+    _plot_curves(REPO / 'results' / f'{args.out}.png', {'OPTED': opted_curve, 'RLFT': rlft_curve},
+                 teacher_score, bar)
+    command = 'scripts/opted experiment sample-efficiency ' + ' '.join(
+        argv if argv is not None else sys.argv[2:])
+    lines = [f'# Sample efficiency: OPTED vs RLFT from the same BC action student\n',
+             f'Command: `{command.strip()}`  \nCommit: {_commit()}  \nWall time: {wall:.0f} s '
+             f'(2 CPU cores)  \nTraining scenes: {args.scenes}; scores on {args.eval_scenes}.\n',
+             f'Teacher score {100 * teacher_score:.1f} %; 95 % of it: {100 * bar:.1f} %; BC student '
+             f'{100 * base_score:.1f} %.\n',
+             '| Method | Episodes to 95 % of the teacher | Best score (%) | Episodes spent |',
+             '|---|---:|---:|---:|']
+    for name, curve in (('OPTED', opted_curve), ('RLFT', rlft_curve)):
+        hit = reach[name]
+        lines.append(f'| {name} | {hit if hit is not None else "not reached (> " + str(curve[-1][0]) + ")"}'
+                     f' | {100 * max(c[1] for c in curve):.1f} | {curve[-1][0]} |')
+    lines.append(f'\n![curve]({args.out}.png)\n')
+    text = '\n'.join(lines) + '\n'
+    write_text_atomic(REPO / 'results' / f'{args.out}.md', text)
+    metrics.write_json(REPO / 'results' / f'{args.out}.json', {
+        'command': command, 'commit': _commit(), 'wall_s': wall, 'teacher_score': teacher_score,
+        'bc_student_score': base_score, 'opted': opted_curve, 'rlft': rlft_curve,
+        'episodes_to_95pct': reach})
+    print(text)
+    return 0
+
+
+def _plot_curves(png: Path, curves: dict, teacher: float, bar: float):
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, curve in curves.items():
+        ax.plot([max(c[0], 1) for c in curve], [100 * c[1] for c in curve], marker='o', label=name)
+    ax.axhline(100 * teacher, color='k', linestyle='--', label='teacher')
+    ax.axhline(100 * bar, color='grey', linestyle=':', label='95 % of teacher')
+    ax.set_xscale('log')
+    ax.set_xlabel('closed-loop training episodes')
+    ax.set_ylabel('scene score (%)')
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    png.parent.mkdir(exist_ok=True)
+    tmp = png.with_suffix('.tmp.png')
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(png)
+
+
+def _write_table(out: str, title: str, argv, name: str, rows: dict, started: float, notes: str,
+                 columns=None):
+    command = f'scripts/opted experiment {name} ' + ' '.join(argv if argv is not None
+                                                               else sys.argv[2:])
+    wall = time.perf_counter() - started
+    table = metrics.markdown_table({k: {m: {'mean': v} for m, v in r.items()}
+                                    for k, r in rows.items()}, columns)
+    text = (f'# {title}\n\nCommand: `{command.strip()}`  \nCommit: {_commit()}  \nWall time: '
+            f'{wall:.0f} s (2 CPU cores)  \n{notes}\n\n{table}')
+    (REPO / 'results').mkdir(exist_ok=True)
+    write_text_atomic(REPO / 'results' / f'{out}.md', text)
+    metrics.write_json(REPO / 'results' / f'{out}.json',
+                       {'command': command, 'commit': _commit(), 'wall_s': wall, 'rows': rows})
+    print(text)
+
+
+def teacher_experiment(argv=None) -> int:
+    p = argparse.ArgumentParser(prog='opted experiment teacher',
+                                description='teacher labels executed through Lambda + MPC vs the '
+                                            "teacher's native actions")
+    p.add_argument('--teacher', default=str(REPO / 'checkpoints' / 'teacher-attention' /
+                                            'teacher.pt'))
+    p.add_argument('--scenes', default='womd:test,gen:target:200:1000',
+                   help='comma-separated scene sets, one block of rows each')
+    p.add_argument('--out', default='teacher_eval')
+    args = p.parse_args(argv)
+    from opted_sim.closed_loop import drive, evaluate
+    from opted_sim.control.mpc import MPCConfig
+    from opted_sim.scenes.sources import load_scene_set
+    from opted_sim.simulator import SimConfig, Simulator
+    from opted_teacher.lambda_labeller import Lambda, TorchTeacher
+    from opted_teacher.plan_following import PlanFollowingTeacher
+    from opted_teacher.policy import load_teacher
+    torch.set_num_threads(2)
+    started = time.perf_counter()
+    model, payload = load_teacher(args.teacher)
+    sim = payload.get('sim_config', {})
+    config = SimConfig(max_agents=int(sim.get('max_agents', 63)),
+                       max_roads=int(sim.get('max_roads', 200)))
+    rows = {}
+    for spec in args.scenes.split(','):
+        bank = pack_scenes(load_scene_set(spec))
+        rows[f'{spec}: native actions'] = evaluate(drive(bank, TorchTeacher(model), config))
+        for fc in (False, True):
+            policy = PlanFollowingTeacher(Lambda(Simulator(bank, 1, config), TorchTeacher(model),
+                                                 40), MPCConfig(friction_circle=fc))
+            name = f"{spec}: Lambda + MPC{' + friction circle' if fc else ''}"
+            rows[name] = evaluate(drive(bank, policy, config))
+            rows[name]['mpc_fallbacks'] = policy.fallbacks
+        for k in rows:
+            rows[k] = {m: float(v) for m, v in rows[k].items() if isinstance(v, (int, float))}
+    _write_table(args.out, 'Teacher evaluation: native actions vs labels through Lambda and the MPC',
+                 argv, 'teacher', rows, started,
+                 f'Teacher: {args.teacher}; plans of 8 waypoints at 0.5 s re-planned every step.')
+    return 0
+
+
+def controller_experiment(argv=None) -> int:
+    p = argparse.ArgumentParser(prog='opted experiment controller',
+                                description='VaVAM-like student before and after OPTED, driven '
+                                            'with and without the MPC friction circle')
+    p.add_argument('--before', default=str(STUDENTS['vavam']))
+    p.add_argument('--after', default=str(REPO / 'runs' / 'experiments' / 'table1' /
+                                          'vavam-opted-s0' / 'student.pt'),
+                   help='the OPTED fine-tuned student (table1 writes it)')
+    p.add_argument('--scenes', default='womd:test')
+    p.add_argument('--out', default='controller')
+    args = p.parse_args(argv)
+    from opted_sim.closed_loop import drive, evaluate
+    from opted_sim.control.mpc import MPCConfig
+    from opted_sim.render.rasterizer import Rasterizer
+    from opted_sim.scenes.sources import load_scene_set
+    from opted_student.driver import CameraStudentDriver
+    from opted_student.models import load_student
+    torch.set_num_threads(2)
+    started = time.perf_counter()
+    scenes = load_scene_set(args.scenes)
+    bank, renderer = pack_scenes(scenes), Rasterizer(scenes)
+    rows = {}
+    for label, path in (('base', args.before), ('+ OPTED', args.after)):
+        model, _ = load_student(path)
+        for fc in (False, True):
+            driver = CameraStudentDriver(model, renderer, MPCConfig(friction_circle=fc))
+            out = evaluate(drive(bank, driver))
+            out['mpc_fallbacks'], out['plans_rejected'] = driver.fallbacks, driver.rejected
+            rows[f"VaVAM {label}, {'friction circle' if fc else 'no friction circle'}"] = {
+                m: float(v) for m, v in out.items() if isinstance(v, (int, float))}
+    _write_table(args.out, f'Controller ablation on {args.scenes}', argv, 'controller', rows,
+                 started, f'Before: {args.before}; after: {args.after}.')
+    return 0
+
+
+EXPERIMENTS = {'table1': table1, 'sample-efficiency': sample_efficiency,
+               'teacher': teacher_experiment, 'controller': controller_experiment}
 
 
 def main(argv=None) -> int:

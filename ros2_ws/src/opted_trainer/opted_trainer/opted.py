@@ -87,10 +87,11 @@ class RolloutBuffer:
 
     FIELDS = ('latent', 'speed', 'accel', 'command', 'target', 'valid')
 
-    def __init__(self, capacity: int):
+    def __init__(self, capacity: int, fields: tuple[str, ...] | None = None):
         if capacity < 1:
             raise ValueError('RolloutBuffer: capacity must be >= 1')
         self.capacity = capacity
+        self.FIELDS = tuple(fields) if fields is not None else type(self).FIELDS
         self.rollouts: list[dict[str, torch.Tensor]] = []
         self.added = 0          # episodes ever added (ids of the kept ones: added - len .. added)
 
@@ -98,7 +99,7 @@ class RolloutBuffer:
         missing = [f for f in self.FIELDS if f not in rollout]
         if missing:
             raise ValueError(f'RolloutBuffer.add: rollout lacks {missing}')
-        n = len(rollout['latent'])
+        n = len(rollout[self.FIELDS[0]])
         if any(len(rollout[f]) != n for f in self.FIELDS):
             raise ValueError('RolloutBuffer.add: fields of a rollout differ in length')
         self.rollouts.append({f: rollout[f] for f in self.FIELDS})
@@ -111,19 +112,21 @@ class RolloutBuffer:
 
     @property
     def states(self) -> int:
-        return sum(len(r['latent']) for r in self.rollouts)
+        return sum(len(r[self.FIELDS[0]]) for r in self.rollouts)
 
     def sample(self, batch: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
         """`batch` states drawn uniformly from all states in the buffer."""
         cat = {f: torch.cat([r[f] for r in self.rollouts]) for f in self.FIELDS}
-        rows = torch.from_numpy(rng.integers(0, len(cat['latent']), batch))
+        rows = torch.from_numpy(rng.integers(0, len(cat[self.FIELDS[0]]), batch))
         return {f: v[rows] for f, v in cat.items()}
 
     def state_dict(self) -> dict:
-        return {'capacity': self.capacity, 'added': self.added, 'rollouts': self.rollouts}
+        return {'capacity': self.capacity, 'added': self.added, 'fields': list(self.FIELDS),
+                'rollouts': self.rollouts}
 
     def load_state_dict(self, state: dict):
         self.capacity, self.added = int(state['capacity']), int(state['added'])
+        self.FIELDS = tuple(state.get('fields', self.FIELDS))
         self.rollouts = [dict(r) for r in state['rollouts']]
 
 
@@ -240,7 +243,7 @@ def buffer_loss(model, buffer: RolloutBuffer, config: OptedConfig) -> float:
     """The decoder's loss on every state of the buffer (deterministic for LTF)."""
     alpha = torch.as_tensor(horizon_weights(model.config.times, config.consumed_s,
                                             config.consumed_weight), dtype=torch.float32)
-    cat = {f: torch.cat([r[f] for r in buffer.rollouts]) for f in RolloutBuffer.FIELDS}
+    cat = {f: torch.cat([r[f] for r in buffer.rollouts]) for f in buffer.FIELDS}
     torch.manual_seed(0)
     return float(model.loss(cat['latent'], cat['speed'], cat['accel'], cat['command'],
                             cat['target'], alpha[None] * cat['valid'].float()))
