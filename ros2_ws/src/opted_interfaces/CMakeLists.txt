@@ -14,6 +14,9 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/WaypointPlan.msg"
   "msg/ControlCommand.msg"
   "msg/ActionDistribution.msg"
+  "msg/NavigationCommand.msg"
+  "msg/SteeringReport.msg"
+  "msg/EpisodeStatus.msg"
   "srv/LabelState.srv"
   DEPENDENCIES builtin_interfaces std_msgs
 )

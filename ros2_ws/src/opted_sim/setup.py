@@ -18,7 +18,8 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            
+            'sim = opted_sim.ros.sim_node:main',
+            'controller = opted_sim.ros.controller_node:main',
         ],
     },
 )

@@ -19,6 +19,7 @@ setup(
     entry_points={
         'console_scripts': [
             'demo = opted_trainer.ros.demo_graph:main',
+            'graph = opted_trainer.ros.graph:main',
         ],
     },
 )

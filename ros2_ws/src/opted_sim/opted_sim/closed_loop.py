@@ -22,6 +22,18 @@ class Driven:
     batch: metrics.EpisodeBatch
     log_yaw: np.ndarray      # (N, T) the ego's logged yaw
 
+    @staticmethod
+    def of(bank: SceneBank, xy: np.ndarray, yaw: np.ndarray, alive: np.ndarray,
+           collision: np.ndarray, offroad: np.ndarray, warmup_steps: int) -> 'Driven':
+        """Episodes of the bank's N scenes (in bank order) from what was recorded per step:
+        xy (N, T, 2) box centre, yaw (N, T), alive (N, T) prefix mask, collision (N, T) kind,
+        offroad (N, T); the human logs come from the bank."""
+        j = bank.ego_agent
+        batch = metrics.EpisodeBatch(ego_xy=xy, ego_yaw=yaw, alive=alive, collision=collision,
+                                     offroad=offroad, log_xy=bank.agent_xy[j].astype(np.float64),
+                                     log_valid=bank.agent_valid[j], warmup_steps=warmup_steps)
+        return Driven(batch, bank.agent_yaw[j].astype(np.float64))
+
 
 def drive(bank: SceneBank, policy, config: SimConfig = SimConfig(), chunk: int = 512) -> Driven:
     n, steps = bank.num_scenes, int(bank.num_steps.max())
@@ -46,11 +58,7 @@ def drive(bank: SceneBank, policy, config: SimConfig = SimConfig(), chunk: int =
             collision[rows, t], offroad[rows, t], alive[rows, t] = m.collision, m.offroad, live
             if t < steps - 1:
                 sim.step(policy.act(sim)[0])
-    j = bank.ego_agent
-    batch = metrics.EpisodeBatch(ego_xy=xy, ego_yaw=yaw, alive=alive, collision=collision,
-                                 offroad=offroad, log_xy=bank.agent_xy[j].astype(np.float64),
-                                 log_valid=bank.agent_valid[j], warmup_steps=config.warmup_steps)
-    return Driven(batch, bank.agent_yaw[j].astype(np.float64))
+    return Driven.of(bank, xy, yaw, alive, collision, offroad, config.warmup_steps)
 
 
 def evaluate(driven: Driven, config: metrics.MetricsConfig = metrics.MetricsConfig()) -> dict:

@@ -56,7 +56,11 @@ class CameraStudentDriver:
         return self.last
 
     def act(self, sim: Simulator):
-        step = self.plan(sim)
+        return self.control(sim, self.plan(sim).plan)
+
+    def control(self, sim: Simulator, plans: np.ndarray):
+        """MPC commands that track (B, K, 2) plans (at the model's waypoint times) from the
+        simulator's current state: the student's own, or one that replaces it (RoaD-recovery)."""
         if self.mpc is None:
             self.mpc = TrackingMPC(self.mpc_config, sim.config.vehicle)
         if len(self._warm) != sim.num_envs:
@@ -67,7 +71,7 @@ class CameraStudentDriver:
             # The plan is in base_link at the current state: there the ego sits at the origin.
             local = np.array([0.0, 0.0, 0.0, st.ego[i, 3], st.ego[i, 4], st.ego[i, 5]])
             try:
-                result = self.mpc.solve(self.times, step.plan[i], local, self._warm[i])
+                result = self.mpc.solve(self.times, plans[i], local, self._warm[i])
             except PlanError:
                 # A plan the controller refuses gets the safe command: brake, keep the wheel.
                 self.rejected += 1

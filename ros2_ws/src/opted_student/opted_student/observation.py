@@ -4,8 +4,9 @@ No privileged input exists in this type: no map, no other agents, no route geome
 navigation command is what a route planner gives a real car (turn left / go straight / turn
 right), derived here from the logged trajectory 40 m ahead, as LTF's command is from the route.
 
-`StudentObserver` builds these from a simulator's state with any `Renderer` (opted_sim.render),
-and keeps the short frame history the video student needs.
+`StudentObserver` builds these from a simulator's state with any `Renderer` (opted_sim.render);
+`FrameHistory` keeps the short frame history the video student needs (the student node feeds it
+camera frames from topics instead).
 """
 from __future__ import annotations
 
@@ -95,31 +96,55 @@ def navigation_command(bank: SceneBank, scenes: np.ndarray, pose: np.ndarray,
     return out
 
 
-class StudentObserver:
-    """Camera observations of a batch of simulator states, with a per-row frame history.
+class FrameHistory:
+    """Per-row ring of the last camera frames: push one (B, C, H, W, 3) image per control step,
+    get the (B, F, C, H, W, 3) frames a sample holds, oldest first.
 
     frames: how many frames a sample holds (1, or the video student's context); frame_stride:
-    simulator steps between them. Before enough history exists the oldest frame repeats.
+    control steps between them. Before enough history exists the oldest frame repeats; a batch of
+    another size starts a new history.
     """
+
+    def __init__(self, frames: int = 1, frame_stride: int = 1):
+        self.frames, self.frame_stride = int(frames), int(frame_stride)
+        self.span = (self.frames - 1) * self.frame_stride + 1
+        self._ring: np.ndarray | None = None      # (B, span, C, H, W, 3), newest last
+
+    def reset(self):
+        self._ring = None
+
+    def push(self, image: np.ndarray) -> np.ndarray:
+        if self._ring is None or self._ring.shape[0] != image.shape[0] or \
+                self._ring.shape[2:] != image.shape[1:]:
+            self._ring = np.repeat(image[:, None], self.span, axis=1)
+        else:
+            self._ring = np.concatenate([self._ring[:, 1:], image[:, None]], axis=1)
+        return np.ascontiguousarray(self._ring[:, ::self.frame_stride][:, -self.frames:])
+
+
+class StudentObserver:
+    """Camera observations of a batch of simulator states, with a per-row frame history
+    (`FrameHistory`: frames per sample, simulator steps between them)."""
 
     def __init__(self, renderer: Renderer, cameras: Sequence[CameraSpec], frames: int = 1,
                  frame_stride: int = 1, command: CommandConfig = CommandConfig()):
         self.renderer, self.cameras = renderer, list(cameras)
-        self.frames, self.frame_stride, self.command = int(frames), int(frame_stride), command
-        self._history: np.ndarray | None = None      # (B, span, C, H, W, 3) ring, newest last
+        self.history, self.command = FrameHistory(frames, frame_stride), command
+
+    @property
+    def frames(self) -> int:
+        return self.history.frames
+
+    @property
+    def frame_stride(self) -> int:
+        return self.history.frame_stride
 
     def reset(self):
-        self._history = None
+        self.history.reset()
 
     def observe(self, bank: SceneBank, scenes: np.ndarray, steps: np.ndarray, ego: np.ndarray,
                 rng: np.random.Generator | None = None) -> CameraObservation:
         """One control step of B rows (call once per simulator step, in order)."""
         image = self.renderer.render(bank, scenes, steps, ego, self.cameras, rng)
-        span = (self.frames - 1) * self.frame_stride + 1
-        if self._history is None or self._history.shape[0] != len(scenes):
-            self._history = np.repeat(image[:, None], span, axis=1)
-        else:
-            self._history = np.concatenate([self._history[:, 1:], image[:, None]], axis=1)
-        frames = self._history[:, ::self.frame_stride][:, -self.frames:]
-        return CameraObservation(np.ascontiguousarray(frames), ego[:, 3].copy(), ego[:, 4].copy(),
+        return CameraObservation(self.history.push(image), ego[:, 3].copy(), ego[:, 4].copy(),
                                  navigation_command(bank, scenes, ego, self.command))

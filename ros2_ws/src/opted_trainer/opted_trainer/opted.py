@@ -180,8 +180,8 @@ def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.nda
                               sim.log_ego_state(st.scene, t_log), reset_episode=False)
             st = sim.state
         live = np.nonzero(st.t < bank.num_steps[st.scene] - 1)[0]
-        actions, _ = driver.act(sim)
-        step = driver.last
+        step = driver.plan(sim)
+        executed = step.plan
         if len(live):
             scenes, tsteps, ego = st.scene[live], st.t[live], st.ego[live]
             t0 = time.perf_counter()
@@ -194,6 +194,9 @@ def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.nda
                     target, rec = recovery_targets(step.plan[live], target, times,
                                                    config.road_threshold_m, config.road_blend_s)
                     recovering += float(rec.sum())
+                    # RoaD executes the recovery: the car is steered back onto the log.
+                    executed = step.plan.copy()
+                    executed[live[rec]] = target[rec]
             label_s += time.perf_counter() - t0
             target = _fill_invalid(target, valid)
             obs = step.obs
@@ -202,6 +205,10 @@ def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.nda
                                  'accel': obs.accel[i], 'command': obs.command[i],
                                  'target': target[j], 'valid': valid[j]})
             states += len(live)
+        if config.method == 'bc':
+            actions = np.zeros((len(rows), 2))     # the next step puts the ego back on its log
+        else:
+            actions, _ = driver.control(sim, executed)
         sim.step(actions)
     rollouts = []
     for p in parts:

@@ -61,6 +61,7 @@ class ControlStatus(IntEnum):
 
     OK = 0
     FALLBACK = 1
+    REJECTED = 2     # the plan raised PlanError; the caller sends `safe_command`
 
 
 @dataclass(frozen=True)
@@ -449,6 +450,13 @@ class TrackingMPC:
             v = max(v + accel * dt, 0.0)
         return commands
 
+    def safe_command(self, steer: float) -> tuple[float, float]:
+        """(accel, steer) sent when no plan can be tracked: brake at `fallback_accel`, keep the
+        wheel where it is (a sudden steer at speed is worse than braking straight on)."""
+        lay, prm = self.layout, self.params
+        accel = float(np.clip(self.config.fallback_accel, lay.min_accel_command, 0.0))
+        return accel, float(np.clip(steer, -prm.max_steer, prm.max_steer))
+
     def solve(self, plan_times: np.ndarray, plan_xy: np.ndarray, state: np.ndarray,
               warm_start: np.ndarray | None = None, time_since_plan: float = 0.0) -> MPCResult:
         """Commands that track a plan from a state.
@@ -513,8 +521,7 @@ class TrackingMPC:
             steer = float(np.clip(commands[0, 1], -prm.max_steer, prm.max_steer))
             status, warm = ControlStatus.OK, np.concatenate([commands[1:], commands[-1:]])
         else:
-            accel = float(np.clip(cfg.fallback_accel, lay.min_accel_command, 0.0))
-            steer = float(np.clip(state[lay.steer], -prm.max_steer, prm.max_steer))
+            accel, steer = self.safe_command(state[lay.steer])
             status, warm = ControlStatus.FALLBACK, None
         return MPCResult(accel=accel, steer=steer, status=status, success=success,
                          solver_status=solver_status, iterations=iterations,

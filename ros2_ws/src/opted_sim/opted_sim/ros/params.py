@@ -18,8 +18,13 @@ C = TypeVar('C')
 _SCALARS = (bool, int, float, str)
 
 
-def declare_config(node: Node, config_type: type[C], prefix: str = '') -> C:
-    """Declare every field of `config_type` as a parameter of `node`; return the filled config."""
+def declare_config(node: Node, config_type: type[C], prefix: str = '',
+                   defaults: C | None = None) -> C:
+    """Declare every field of `config_type` as a parameter of `node`; return the filled config.
+
+    A field that is itself a config dataclass (SimConfig.vehicle) becomes the parameters
+    `<field>.<subfield>`. `defaults`: an instance whose values replace the dataclass defaults.
+    """
     if not dataclasses.is_dataclass(config_type):
         raise TypeError(f'{config_type!r} is not a dataclass')
     hints = typing.get_type_hints(config_type)
@@ -27,12 +32,17 @@ def declare_config(node: Node, config_type: type[C], prefix: str = '') -> C:
     for field in dataclasses.fields(config_type):
         name = prefix + field.name
         kind = hints[field.name]
-        if field.default is not dataclasses.MISSING:
+        if defaults is not None:
+            default = getattr(defaults, field.name)
+        elif field.default is not dataclasses.MISSING:
             default = field.default
         elif field.default_factory is not dataclasses.MISSING:
             default = field.default_factory()
         else:
             raise ValueError(f'{config_type.__name__}.{field.name}: a ROS parameter needs a default')
+        if dataclasses.is_dataclass(kind):
+            values[field.name] = declare_config(node, kind, name + '.', default)
+            continue
         if isinstance(default, tuple):
             default = list(default)
         elif not isinstance(default, _SCALARS):
