@@ -8,7 +8,7 @@ import re
 import numpy as np
 import pytest
 import torch
-from hand_scenes import scene_with, straight_road
+from hand_scenes import scene_with
 
 from opted_sim.bank import pack_scenes
 from opted_sim.render.camera import CameraSpec

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -142,11 +143,15 @@ def main(argv=None) -> int:
 
     torch.manual_seed(args.seed)
     model = build_student(config)
+    if hasattr(model, 'set_target_stats'):
+        _, targets = samples.targets(np.random.default_rng(args.seed).choice(
+            len(samples), min(8192, len(samples)), replace=False))
+        model.set_target_stats(targets.mean(0), targets.std(0))
     model.train()
     optim = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
     warmup = max(1, min(100, args.steps // 10))
     sched = torch.optim.lr_scheduler.LambdaLR(optim, lambda k: min(1.0, (k + 1) / warmup) * 0.5 * (
-        1.0 + np.cos(np.pi * min(1.0, k / args.steps))))   # linear warm-up, cosine decay
+        1.0 + math.cos(math.pi * min(1.0, k / args.steps))))   # linear warm-up, cosine decay
     step, rng = 0, np.random.default_rng(args.seed)
     checkpoint = run / 'checkpoint.pt'
     if checkpoint.exists():

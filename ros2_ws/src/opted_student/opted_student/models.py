@@ -99,14 +99,21 @@ class _Student(nn.Module):
         super().__init__()
         self.config = config
         cam = config.camera
-        self.backbone = ConvBackbone(3 * config.frames, config.width, config.latent,
+        self.backbone = ConvBackbone(self.input_channels(config), config.width, config.latent,
                                      cam.height_px, cam.width_px)
         self.register_buffer('scale', torch.tensor(WAYPOINT_SCALE, dtype=torch.float32))
         self.register_buffer('times', torch.tensor(config.times, dtype=torch.float32))
 
+    @staticmethod
+    def input_channels(config: StudentConfig) -> int:
+        return 3 * config.frames
+
     def encode(self, frames: np.ndarray | torch.Tensor) -> torch.Tensor:
         x = frames if isinstance(frames, torch.Tensor) else frames_to_tensor(frames)
-        return self.backbone(x)
+        return self.backbone(self.prepare(x))
+
+    def prepare(self, x: torch.Tensor) -> torch.Tensor:
+        return x
 
     def freeze_backbone(self, frozen: bool = True):
         for p in self.backbone.parameters():
@@ -177,9 +184,26 @@ class VaVAMStudent(_Student):
     """Flow matching (rectified flow): x_t = (1 - t) x_0 + t x_1, the net regresses x_1 - x_0;
     inference integrates dx/dt = v(x, t) from the fixed sample x_0 = `noise` over t in [0, 1]."""
 
+    @staticmethod
+    def input_channels(config: StudentConfig) -> int:
+        return 3 * config.frames + 3 * (config.frames - 1)
+
+    def prepare(self, x: torch.Tensor) -> torch.Tensor:
+        """Early fusion of the frames and their successive differences: the motion channels make
+        the ego's speed, which this student is not told, directly visible to the first layer."""
+        return torch.cat([x, x[:, 3:] - x[:, :-3]], dim=1)
+
+    def set_target_stats(self, mean: np.ndarray, std: np.ndarray):
+        """Per-waypoint mean and std (K, 2) of the training targets: the flow runs in these
+        standardised units (noise and data on one scale), stored with the weights."""
+        self.target_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
+        self.target_std.copy_(torch.as_tensor(std, dtype=torch.float32).clamp_min(0.05))
+
     def __init__(self, config: StudentConfig = vavam_config()):
         super().__init__(config)
         k = config.waypoints
+        self.register_buffer('target_mean', torch.zeros(k, 2))
+        self.register_buffer('target_std', torch.tensor(WAYPOINT_SCALE).expand(k, 2).clone())
         self.velocity = nn.Sequential(
             nn.Linear(2 * k + 16 + config.latent + 3, config.hidden), nn.GELU(),
             nn.Linear(config.hidden, config.hidden), nn.GELU(),
@@ -198,12 +222,12 @@ class VaVAMStudent(_Student):
         for i in range(n):
             t = torch.full((b,), i / n)
             x = x + self._v(x, t, latent, command) / n
-        return x.view(b, self.config.waypoints, 2) * self.scale
+        return x.view(b, self.config.waypoints, 2) * self.target_std + self.target_mean
 
     def loss(self, latent, speed, accel, command, target, weights=None):
         """Flow-matching loss on the normalised target; `weights` (K,) weight the waypoints."""
         b, k = target.shape[0], self.config.waypoints
-        x1 = (target / self.scale).reshape(b, 2 * k)
+        x1 = ((target - self.target_mean) / self.target_std).reshape(b, 2 * k)
         x0 = torch.randn_like(x1)
         t = torch.rand(b)
         xt = (1 - t[:, None]) * x0 + t[:, None] * x1

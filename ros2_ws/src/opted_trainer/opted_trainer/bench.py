@@ -7,7 +7,6 @@ import argparse
 import json
 import time
 
-import numpy as np
 import torch
 
 from opted_sim.bank import pack_scenes
@@ -25,7 +24,9 @@ def iteration(argv=None) -> int:
     p.add_argument('--count', type=int, default=32, help='scenes in the iteration')
     p.add_argument('--student', default=str(DEFAULT_STUDENT))
     p.add_argument('--teacher', default=str(DEFAULT_TEACHER))
-    p.add_argument('--threads', type=int, default=2)
+    p.add_argument('--threads', type=int, default=1,
+                   help='torch threads (1: the networks of the loop run small batches; a second '
+                        'thread gains little and, while the other core is busy, costs ~10x)')
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     scenes = load_scene_set(args.scenes)[:args.count]

@@ -13,6 +13,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'demo': ('opted_trainer.ros.demo_graph:main',
              'the main job: the shipped teacher labels a shipped real scene over ROS 2 (scene '
              'source, Lambda label service, student-side client)'),
+    'graph': ('opted_trainer.ros.graph:main',
+              'the closed-loop driving graph over ROS 2 on one scene in lockstep (simulator, '
+              'camera student, MPC controller; --teacher adds the label service) and its metrics'),
     'generate': ('opted_sim.scenes.generator:main',
                  'generate a procedural scene corpus into the scene cache'),
     'log-replay': ('opted_sim.log_replay:main',

@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     parser.add_argument('--name', default=None, help='row name in the table')
     parser.add_argument('--out', type=Path, default=None, help='write <out>.json and <out>.md')
     args = parser.parse_args(argv)
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)
     scenes = load_scene_set(args.scenes)
     bank = pack_scenes(scenes)
     if args.policy == 'student':

@@ -70,7 +70,7 @@ def evaluate_student(model, renderer, eval_spec: str, pretrain_spec: str) -> dic
     out['ade_3s_pretrain_m'] = pretrain(model)
     torch.set_num_threads(1)
     out['latency_median_ms'] = _latency_ms(model, target.obs)
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)
     return {k: float(v) for k, v in out.items() if isinstance(v, (int, float))}
 
 
@@ -92,7 +92,7 @@ def table1(argv=None) -> int:
     from opted_sim.scenes.sources import load_scene_set
     from opted_student.models import load_student
     from opted_trainer import finetune
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)
     started = time.perf_counter()
     root = REPO / 'runs' / 'experiments' / args.out
     renderer = Rasterizer(load_scene_set(args.scenes) + load_scene_set(args.eval_scenes)
@@ -185,7 +185,7 @@ def sample_efficiency(argv=None) -> int:
     from opted_teacher.ppo import PPOConfig, PPOTrainer
     from opted_trainer.opted import OptedConfig
     from opted_trainer.opted_action import ActionOptedTrainer
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)
     started = time.perf_counter()
     student, payload = load_teacher(args.student)
     teacher, tpayload = load_teacher(args.teacher)
@@ -231,7 +231,7 @@ def sample_efficiency(argv=None) -> int:
                  teacher_score, bar)
     command = 'scripts/opted experiment sample-efficiency ' + ' '.join(
         argv if argv is not None else sys.argv[2:])
-    lines = [f'# Sample efficiency: OPTED vs RLFT from the same BC action student\n',
+    lines = ['# Sample efficiency: OPTED vs RLFT from the same BC action student\n',
              f'Command: `{command.strip()}`  \nCommit: {_commit()}  \nWall time: {wall:.0f} s '
              f'(2 CPU cores)  \nTraining scenes: {args.scenes}; scores on {args.eval_scenes}.\n',
              f'Teacher score {100 * teacher_score:.1f} %; 95 % of it: {100 * bar:.1f} %; BC student '
@@ -307,7 +307,7 @@ def teacher_experiment(argv=None) -> int:
     from opted_teacher.lambda_labeller import Lambda, TorchTeacher
     from opted_teacher.plan_following import PlanFollowingTeacher
     from opted_teacher.policy import load_teacher
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)
     started = time.perf_counter()
     model, payload = load_teacher(args.teacher)
     sim = payload.get('sim_config', {})
@@ -348,7 +348,7 @@ def controller_experiment(argv=None) -> int:
     from opted_sim.scenes.sources import load_scene_set
     from opted_student.driver import CameraStudentDriver
     from opted_student.models import load_student
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)
     started = time.perf_counter()
     scenes = load_scene_set(args.scenes)
     bank, renderer = pack_scenes(scenes), Rasterizer(scenes)

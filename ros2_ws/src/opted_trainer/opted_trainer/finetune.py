@@ -15,7 +15,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from opted_sim.bank import BankConfig, pack_scenes
@@ -47,7 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--iterations', type=int, default=0,
                    help='stop after this many iterations in total (0: all epochs)')
     p.add_argument('--friction-circle', action='store_true', help='MPC friction circle')
-    p.add_argument('--threads', type=int, default=2)
+    p.add_argument('--threads', type=int, default=1,
+                   help='torch threads (1: the networks of the loop run small batches; a second '
+                        'thread gains little and, while the other core is busy, costs ~10x)')
     defaults = OptedConfig()
     for name in CONFIG_FLAGS:
         f = next(x for x in dataclasses.fields(OptedConfig) if x.name == name)

@@ -31,7 +31,7 @@ from opted_sim.bank import SceneBank
 from opted_sim.simulator import SimConfig, Simulator
 from opted_student.data import to_local
 from opted_student.driver import CameraStudentDriver
-from opted_student.models import measurements_to_tensors
+
 
 METHODS = ('opted', 'bc', 'road')
 

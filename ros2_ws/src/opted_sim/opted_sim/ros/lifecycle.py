@@ -22,6 +22,11 @@ def run_node(make_node: Callable[[], Node], args=None) -> int:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        # A callback running when the signal shut the context down fails on its next call into
+        # rcl (a publish): the same clean stop, not an error.
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()

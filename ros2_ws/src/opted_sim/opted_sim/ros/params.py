@@ -39,7 +39,8 @@ def declare_config(node: Node, config_type: type[C], prefix: str = '',
         elif field.default_factory is not dataclasses.MISSING:
             default = field.default_factory()
         else:
-            raise ValueError(f'{config_type.__name__}.{field.name}: a ROS parameter needs a default')
+            raise ValueError(f'{config_type.__name__}.{field.name}: a ROS parameter needs a '
+                             'default')
         if dataclasses.is_dataclass(kind):
             values[field.name] = declare_config(node, kind, name + '.', default)
             continue

@@ -33,15 +33,17 @@ DEFAULT_TEACHER = REPO / 'checkpoints' / 'teacher-attention' / 'teacher.pt'
 
 
 class LabelClient(Node):
-    def __init__(self, state_topic: str, service: str, **kwargs):
+    """Asks for a label of every SceneState it receives, at the student's waypoint `times` (s)."""
+
+    def __init__(self, state_topic: str, service: str, times=STUDENT_TIMES_S, **kwargs):
         super().__init__('student_labels', **kwargs)
+        self.times = [float(t) for t in times]
         self.client = self.create_client(LabelState, service)
         self.create_subscription(SceneState, state_topic, self._on_state, 10)
         self.answers: dict[int, LabelState.Response] = {}
 
     def _on_state(self, msg: SceneState):
-        future = self.client.call_async(LabelState.Request(state=msg,
-                                                           waypoint_times=STUDENT_TIMES_S))
+        future = self.client.call_async(LabelState.Request(state=msg, waypoint_times=self.times))
         future.add_done_callback(lambda f, step=msg.step: self.answers.__setitem__(step, f.result()))
 
 

@@ -1,0 +1,142 @@
+"""Student node: camera frames + odometry + navigation command -> a waypoint plan.
+
+Inputs (QoS reliable, volatile, depth 10), paired by header stamp (the sim time of the state):
+`~/input/<camera>/image` (sensor_msgs/Image rgb8, one per camera of the checkpoint's rig, at the
+size the student was trained on), `~/input/odometry` (nav_msgs/Odometry: speed in
+twist.linear.x), `~/input/acceleration` (geometry_msgs/AccelWithCovarianceStamped: accel.linear.x),
+`~/input/navigation_command` (opted_interfaces/NavigationCommand). Output `~/output/plan`
+(opted_interfaces/WaypointPlan, frame `base_link`, stamped with the observation's stamp).
+`~/input/decoder_weights` (std_msgs/String: path of a student checkpoint of the same
+architecture) replaces the planning decoder's weights between two steps.
+
+The frame history of a video student is `FrameHistory` (what StudentObserver uses); an
+observation stamped before the previous one starts a new episode (the history restarts); one
+with the previous stamp is a repeat and gets the previous plan again.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from geometry_msgs.msg import AccelWithCovarianceStamped
+from nav_msgs.msg import Odometry
+from opted_interfaces.msg import NavigationCommand, Waypoint, WaypointPlan
+from rclpy.node import Node
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+
+from opted_sim.paths import repo_root
+from opted_sim.render.camera import CameraSpec
+from opted_sim.ros.lifecycle import run_node
+from opted_sim.ros.params import declare_config
+from opted_sim.ros.sync import LOCKSTEP_QOS, StampSync, time_from_ns
+from opted_sim.ros.vehicle_topics import BASE_LINK, read_speed_accel
+from opted_student.models import load_student, measurements_to_tensors
+from opted_student.observation import CameraObservation, Command, FrameHistory
+
+DEFAULT_CHECKPOINT = repo_root() / 'checkpoints' / 'student-ltf' / 'student.pt'
+
+
+@dataclass(frozen=True)
+class StudentNodeConfig:
+    checkpoint: str = field(default=str(DEFAULT_CHECKPOINT), metadata={
+        'doc': 'student checkpoint (opted_student.models.save_student)'})
+
+
+def image_to_array(msg: Image, camera: CameraSpec) -> np.ndarray:
+    """sensor_msgs/Image rgb8 of `camera`'s size -> (H, W, 3) uint8; ValueError names the field."""
+    if msg.encoding != 'rgb8':
+        raise ValueError(f"{camera.name} image.encoding: expected 'rgb8', got '{msg.encoding}'")
+    if (msg.height, msg.width) != (camera.height_px, camera.width_px):
+        raise ValueError(f'{camera.name} image: {msg.width}x{msg.height} px, the student sees '
+                         f'{camera.width_px}x{camera.height_px}')
+    if msg.step != 3 * msg.width or len(msg.data) != msg.step * msg.height:
+        raise ValueError(f'{camera.name} image.data: {len(msg.data)} bytes with step {msg.step} '
+                         f'for {msg.width}x{msg.height} rgb8')
+    return np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.width, 3)
+
+
+class StudentNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__('student', **kwargs)
+        self.settings = declare_config(self, StudentNodeConfig)
+        self.model, _ = load_student(self.settings.checkpoint)
+        cfg = self.model.config
+        self.cameras = [cfg.camera]
+        self.times = np.asarray(cfg.times, np.float64)
+        self.history = FrameHistory(cfg.frames, cfg.frame_stride)
+        inputs = [f'{c.name}/image' for c in self.cameras] + [
+            'odometry', 'acceleration', 'navigation_command']
+        self.sync = StampSync(inputs, self._on_observation)
+        for camera in self.cameras:
+            self.create_subscription(Image, f'~/input/{camera.name}/image',
+                                     self.sync.callback(f'{camera.name}/image'), LOCKSTEP_QOS)
+        self.create_subscription(Odometry, '~/input/odometry', self.sync.callback('odometry'),
+                                 LOCKSTEP_QOS)
+        self.create_subscription(AccelWithCovarianceStamped, '~/input/acceleration',
+                                 self.sync.callback('acceleration'), LOCKSTEP_QOS)
+        self.create_subscription(NavigationCommand, '~/input/navigation_command',
+                                 self.sync.callback('navigation_command'), LOCKSTEP_QOS)
+        self.create_subscription(String, '~/input/decoder_weights', self._on_decoder_weights,
+                                 LOCKSTEP_QOS)
+        self.plan_pub = self.create_publisher(WaypointPlan, '~/output/plan', LOCKSTEP_QOS)
+        self.last_stamp_ns: int | None = None
+        self.last_plan: WaypointPlan | None = None
+        self.observations = 0
+        self.get_logger().info(f'{cfg.kind} student from {self.settings.checkpoint}, cameras '
+                               f'{[c.name for c in self.cameras]}')
+
+    def _observation(self, msgs: dict) -> CameraObservation:
+        """The student's input from the paired messages (checked before the model sees them)."""
+        image = np.stack([image_to_array(msgs[f'{c.name}/image'], c) for c in self.cameras])
+        speed, accel = read_speed_accel(msgs['odometry'], msgs['acceleration'])
+        command = msgs['navigation_command'].command
+        if command not in [int(c) for c in Command]:
+            raise ValueError(f'navigation_command.command: {command} is not a Command')
+        return CameraObservation(self.history.push(image[None]), np.array([speed]),
+                                 np.array([accel]), np.array([command], np.int64))
+
+    def _on_observation(self, stamp: int, msgs: dict):
+        if stamp == self.last_stamp_ns and self.last_plan is not None:
+            self.plan_pub.publish(self.last_plan)       # a repeated state: the same plan
+            return
+        if self.last_stamp_ns is not None and stamp < self.last_stamp_ns:
+            self.get_logger().info('observation older than the last one: a new episode')
+            self.history.reset()
+        try:
+            obs = self._observation(msgs)
+        except ValueError as exc:
+            self.get_logger().error(f'observation at {stamp} ns rejected: {exc}')
+            return
+        with torch.inference_mode():
+            self.model.eval()
+            plan = self.model.plan(self.model.encode(obs.frames),
+                                   *measurements_to_tensors(obs)).double().numpy()[0]
+        if not np.all(np.isfinite(plan)):
+            self.get_logger().warning(f'the student planned a non-finite waypoint at {stamp} ns')
+        msg = WaypointPlan()
+        msg.header.stamp, msg.header.frame_id = time_from_ns(stamp), BASE_LINK
+        msg.waypoints = [Waypoint(t=float(t), x=float(x), y=float(y))
+                         for t, (x, y) in zip(self.times, plan)]
+        self.last_stamp_ns, self.last_plan = stamp, msg
+        self.observations += 1
+        self.plan_pub.publish(msg)
+
+    def _on_decoder_weights(self, msg: String):
+        """Load the decoder (everything but the backbone) of a checkpoint of the same student."""
+        try:
+            other, _ = load_student(msg.data)
+            if other.config != self.model.config:
+                raise ValueError(f'{msg.data}: a different student ({other.config}) than '
+                                 f'{self.model.config}')
+        except ValueError as exc:
+            self.get_logger().error(f'decoder weights not loaded: {exc}')
+            return
+        decoder = {k: v for k, v in other.state_dict().items() if not k.startswith('backbone.')}
+        self.model.load_state_dict(decoder, strict=False)
+        self.get_logger().info(f'decoder weights loaded from {msg.data}')
+
+
+def main(args=None):
+    return run_node(StudentNode, args)
