@@ -182,7 +182,8 @@ def _time_embedding(t: torch.Tensor, size: int = 16) -> torch.Tensor:
 
 class VaVAMStudent(_Student):
     """Flow matching (rectified flow): x_t = (1 - t) x_0 + t x_1, the net regresses x_1 - x_0;
-    inference integrates dx/dt = v(x, t) from the fixed sample x_0 = `noise` over t in [0, 1]."""
+    inference integrates dx/dt = v(x, t) from the fixed sample x_0 = `noise` (zeros) over t in
+    [0, 1], in per-waypoint standardised units."""
 
     @staticmethod
     def input_channels(config: StudentConfig) -> int:
@@ -208,8 +209,10 @@ class VaVAMStudent(_Student):
             nn.Linear(2 * k + 16 + config.latent + 3, config.hidden), nn.GELU(),
             nn.Linear(config.hidden, config.hidden), nn.GELU(),
             nn.Linear(config.hidden, 2 * k))
-        generator = torch.Generator().manual_seed(0)
-        self.register_buffer('noise', torch.randn(2 * k, generator=generator))
+        # The fixed noise sample inference starts from: the noise distribution's mean, so the plan
+        # is the flow's central one (measured on held-out pretrain scenes at step 250 of BC: ADE@3 s
+        # 2.0 m from zeros vs 3.9 m from one N(0, I) draw).
+        self.register_buffer('noise', torch.zeros(2 * k))
 
     def _v(self, x, t, latent, command):
         return self.velocity(torch.cat([x, _time_embedding(t), latent, _one_hot(command)], dim=1))

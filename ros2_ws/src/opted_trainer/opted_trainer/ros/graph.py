@@ -47,68 +47,18 @@ def remap(pairs: list[tuple[str, str]]) -> list[str]:
     return args
 
 
-@dataclass
-class Recording:
-    """One episode as the graph saw it, per step t (0 = first state): the ego's rear axle
-    x, y, yaw in `map` (SceneState), the EpisodeStatus, and the student's plan (K, 2)."""
-
-    ego: dict[int, np.ndarray] = field(default_factory=dict)
-    status: dict[int, EpisodeStatus] = field(default_factory=dict)
-    plans: dict[int, np.ndarray] = field(default_factory=dict)
-
-    @property
-    def steps(self) -> int:
-        """Consecutive steps recorded from step 0."""
-        n = 0
-        while n in self.ego and n in self.status:
-            n += 1
-        return n
-
-    @property
-    def done(self) -> bool:
-        return any(s.done for s in self.status.values())
-
-    def rear_axle(self) -> np.ndarray:
-        """(T, 3) x, y, yaw of base_link over the recorded steps."""
-        return np.array([self.ego[t] for t in range(self.steps)]).reshape(-1, 3)
-
-    def driven(self, bank, vehicle, warmup_steps: int = 0) -> Driven:
-        """The episode as closed_loop.drive records one (bank: the one-scene bank driven)."""
-        total, n = int(bank.agent_xy.shape[1]), self.steps
-        pose = self.rear_axle()
-        xy, yaw = np.zeros((1, total, 2)), np.zeros((1, total))
-        alive = np.zeros((1, total), bool)
-        collision, offroad = np.zeros((1, total), np.int8), np.zeros((1, total), bool)
-        xy[0, :n] = rear_axle_to_centre(pose[:, :2], pose[:, 2], vehicle)
-        yaw[0, :n], alive[0, :n] = pose[:, 2], True
-        collision[0, :n] = [self.status[t].collision for t in range(n)]
-        offroad[0, :n] = [self.status[t].offroad for t in range(n)]
-        return Driven.of(bank, xy, yaw, alive, collision, offroad, warmup_steps)
-
-
 class EpisodeRecorder(Node):
+    """Fills a Recording from the simulator's state and status and the student's plan."""
+
     def __init__(self, **kwargs):
         super().__init__('graph_recorder', **kwargs)
         self.recording = Recording()
-        self.sync = StampSync(('scene_state', 'episode_status'), self._on_state)
         self.create_subscription(SceneState, '/sim/output/scene_state',
-                                 self.sync.callback('scene_state'), LOCKSTEP_QOS)
+                                 self.recording.add_scene_state, LOCKSTEP_QOS)
         self.create_subscription(EpisodeStatus, '/sim/output/episode_status',
-                                 self.sync.callback('episode_status'), LOCKSTEP_QOS)
-        self.create_subscription(WaypointPlan, '/student/output/plan', self._on_plan,
+                                 self.recording.add_episode_status, LOCKSTEP_QOS)
+        self.create_subscription(WaypointPlan, '/student/output/plan', self.recording.add_plan,
                                  LOCKSTEP_QOS)
-        self._step_of: dict[int, int] = {}
-
-    def _on_state(self, stamp: int, msgs: dict):
-        state, status = msgs['scene_state'], msgs['episode_status']
-        self._step_of[stamp] = status.step
-        self.recording.ego[status.step] = np.array([state.ego.x, state.ego.y, state.ego.yaw])
-        self.recording.status[status.step] = status
-
-    def _on_plan(self, msg: WaypointPlan):
-        step = self._step_of.get(stamp_ns(msg.header.stamp))
-        if step is not None:
-            self.recording.plans[step] = np.array([[w.x, w.y] for w in msg.waypoints])
 
 
 class DrivingGraph:
