@@ -20,6 +20,7 @@ setup(
         'console_scripts': [
             'demo = opted_trainer.ros.demo_graph:main',
             'graph = opted_trainer.ros.graph:main',
+            'recorder = opted_trainer.ros.recorder:main',
         ],
     },
 )

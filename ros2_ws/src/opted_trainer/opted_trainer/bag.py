@@ -168,7 +168,7 @@ def _read_rosbags(folder: Path) -> Bag:
         topics = {c.topic: c.msgtype for c in reader.connections}
         messages = [BagMessage(c.topic, c.msgtype, t, reader.deserialize(raw, c.msgtype))
                     for c, t, raw in reader.messages()]
-        custom = dict(reader.readers[0].metadata.custom or {})
+        custom = dict(getattr(reader.readers[0].storage.metadata, 'custom', None) or {})
     return Bag(folder, messages, topics, custom)
 
 

@@ -32,6 +32,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
                    "the paper's experiments: `opted experiment table1 --help`"),
     'evaluate': ('opted_trainer.evaluate:main',
                  'closed-loop metrics of a policy on a scene set (JSON + Markdown table)'),
+    'replay': ('opted_trainer.replay:main',
+               'score a bag of `opted graph --bag` again without ROS: metrics, summary PNG, '
+               "bird's-eye MP4; --relabel labels its states with a teacher"),
     'contact-sheet': ('opted_sim.render.contact_sheet:main',
                       'PNG of camera frames next to bird\'s-eye views of the same states'),
     'bench': ('opted_trainer.cli:bench', 'benchmarks: `opted bench <name> --help`'),
@@ -45,6 +48,8 @@ BENCHES: dict[str, tuple[str, str]] = {
     'label': ('opted_teacher.bench:label', 'Lambda labels/s at K = 40'),
     'iteration': ('opted_trainer.bench:iteration',
                   'one OPTED iteration (32 scenes): collect, label, update seconds'),
+    'graph': ('opted_trainer.bench_graph:main',
+              'the ROS graph: lockstep steps/s, per-hop latency, real-time missed deadlines'),
     'student': ('opted_student.bench:main',
                 'camera students: planning latency per step, batch 1, CPU'),
 }

@@ -17,6 +17,12 @@ with the state's sim time:
 `~/output/scene_state` (opted_interfaces/SceneState, what Lambda needs); `~/output/episode_status`
 (opted_interfaces/EpisodeStatus). Input `~/input/control` (opted_interfaces/ControlCommand).
 Service `~/reset` (std_srvs/Trigger): restart the episode at step 0.
+
+`mode`: `lockstep` (above) or `realtime`: the simulator steps on a wall timer every `sim.dt`
+(10 Hz) whatever has arrived, with the latest finite command (before the first one: no
+acceleration, the wheel kept); a step whose state's own command (stamped with its time) had not
+arrived when the timer fired counts as missed (`missed_steps`), the deadline a real car's stack
+must meet.
 """
 from __future__ import annotations
 
@@ -31,6 +37,7 @@ from nav_msgs.msg import Odometry
 from opted_interfaces.msg import (
     ControlCommand, EpisodeStatus, NavigationCommand, SceneState, SteeringReport,
 )
+from rclpy.clock import Clock as RosClock, ClockType
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image
@@ -38,6 +45,7 @@ from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
 from opted_sim.bank import pack_scenes
+from opted_sim.dynamics import STEER
 from opted_sim.metrics import AT_FAULT_COLLISIONS
 from opted_sim.render.camera import CameraSpec, camera_info, check_rig
 from opted_sim.render.rasterizer import Rasterizer
@@ -46,6 +54,7 @@ from opted_sim.ros.log_replay_source import scene_state_message
 from opted_sim.ros.params import declare_config
 from opted_sim.ros.sync import LOCKSTEP_QOS, stamp_ns
 from opted_sim.ros.vehicle_topics import vehicle_messages
+from opted_sim.scenes.model import Scene
 from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig, Simulator
 # The route planner's command lives with the student's observation; the simulator stands in for
@@ -63,6 +72,12 @@ class SimNodeConfig:
     resend_s: float = field(default=1.0, metadata={
         'doc': 's of wall time without the command of the current step before its state is '
                'published again (same stamp); <= 0 never'})
+    mode: str = field(default='lockstep', metadata={
+        'doc': "lockstep: step on the command of the current state; realtime: step every "
+               "sim.dt of wall time with the latest command, counting late commands as missed"})
+
+
+MODES = ('lockstep', 'realtime')
 
 
 def camera_info_message(spec: CameraSpec, stamp) -> CameraInfo:
@@ -83,15 +98,19 @@ def image_message(frame: np.ndarray, stamp, frame_id: str) -> Image:
 
 
 class SimNode(Node):
-    def __init__(self, cameras: Sequence[CameraSpec] | None = None, **kwargs):
+    def __init__(self, cameras: Sequence[CameraSpec] | None = None,
+                 scenes: Sequence[Scene] | None = None, **kwargs):
+        """cameras / scenes: given in process instead of the `camera.*` / `scenes` parameters."""
         super().__init__('sim', **kwargs)
         self.settings = declare_config(self, SimNodeConfig)
+        if self.settings.mode not in MODES:
+            raise ValueError(f"mode: '{self.settings.mode}', expected one of {MODES}")
         self.cameras = list(cameras) if cameras is not None else [
             declare_config(self, CameraSpec, 'camera.')]
         check_rig(self.cameras)
         sim_config = declare_config(self, SimConfig, 'sim.')
         self.command_config = declare_config(self, CommandConfig, 'command.')
-        scenes = load_scene_set(self.settings.scenes)
+        scenes = list(scenes) if scenes is not None else load_scene_set(self.settings.scenes)
         if not 0 <= self.settings.scene_index < len(scenes):
             raise ValueError(f'scene_index: {self.settings.scene_index} outside the '
                              f'{len(scenes)} scenes of {self.settings.scenes}')
@@ -122,13 +141,23 @@ class SimNode(Node):
         self.commands_applied = 0
         self._outbox: list = []
         self._published_at = 0.0
-        if self.settings.resend_s > 0.0:
+        self.realtime = self.settings.mode == 'realtime'
+        self.stop_at_step: int | None = None      # in process: take no command from this step
+        self.missed_steps = 0
+        self._latest_command: tuple[float, float] | None = None
+        self._command_in_time = False
+        self._tick = None
+        if self.realtime:
+            # Wall time, whatever the node's clock: the deadline is the real one.
+            self._tick = self.create_timer(sim_config.dt, self._realtime_step,
+                                           clock=RosClock(clock_type=ClockType.STEADY_TIME))
+        elif self.settings.resend_s > 0.0:
             self.create_timer(self.settings.resend_s / 2.0, self._resend_if_stalled)
         self._autostart = self.create_timer(0.05, self._try_autostart) \
             if self.settings.autostart else None
         self.get_logger().info(
             f'{self.bank.scene_ids[0]}: {int(self.bank.num_steps[0])} steps, cameras '
-            f'{[c.name for c in self.cameras]}, waiting to '
+            f'{[c.name for c in self.cameras]}, {self.settings.mode}, waiting to '
             f'{"start" if self.settings.autostart else "be reset"}')
 
     # ------------------------------------------------------------------------------ episode
@@ -137,8 +166,16 @@ class SimNode(Node):
         self.sim.reset(np.array([0]))
         self.done = False
         self.commands_applied = 0
+        self.missed_steps = 0
+        self._latest_command, self._command_in_time = None, False
         self.get_logger().info(f'{self.bank.scene_ids[0]}: episode started')
         self._publish_state()
+        if self._tick is not None:
+            self._tick.reset()                 # step 0 gets a full period
+
+    def pause(self) -> None:
+        """Take no further command: the episode stays at its current state (until a reset)."""
+        self.step_stamp_ns = None
 
     def _try_autostart(self):
         if self.count_publishers(self.control_sub.topic_name) > 0:
@@ -154,6 +191,9 @@ class SimNode(Node):
         return response
 
     def _on_control(self, msg: ControlCommand):
+        if self.realtime:
+            self._on_control_realtime(msg)
+            return
         stamp = stamp_ns(msg.header.stamp)
         if self.step_stamp_ns is None or self.done or stamp != self.step_stamp_ns:
             # Not the command of the state awaiting one: a repeat, or for an older state.
@@ -165,6 +205,29 @@ class SimNode(Node):
                 f'{msg.acceleration}, steering_angle {msg.steering_angle}): not applied')
             return
         self.sim.step(np.array([[msg.acceleration, msg.steering_angle]]))
+        self.commands_applied += 1
+        self._publish_state()
+
+    def _on_control_realtime(self, msg: ControlCommand):
+        if not (math.isfinite(msg.acceleration) and math.isfinite(msg.steering_angle)):
+            self.get_logger().error(f'command stamped {stamp_ns(msg.header.stamp)} ns is not '
+                                    'finite: not used')
+            return
+        self._latest_command = (msg.acceleration, msg.steering_angle)
+        if self.step_stamp_ns is not None and stamp_ns(msg.header.stamp) == self.step_stamp_ns:
+            self._command_in_time = True
+
+    def _realtime_step(self):
+        if self.step_stamp_ns is None or self.done:
+            return
+        if not self._command_in_time:
+            self.missed_steps += 1
+        if self._latest_command is None:
+            action = (0.0, float(self.sim.state.ego[0, STEER]))   # none yet: keep the wheel
+        else:
+            action = self._latest_command
+        self._command_in_time = False
+        self.sim.step(np.array([action], np.float64))
         self.commands_applied += 1
         self._publish_state()
 
@@ -194,12 +257,15 @@ class SimNode(Node):
                                                     self.info_pubs):
             outbox.append((info_pub, camera_info_message(spec, header.stamp)))
             outbox.append((image_pub, image_message(frame, header.stamp, f'{spec.name}_optical')))
-        self.step_stamp_ns = None if self.done else stamp_ns(header.stamp)
+        stop = self.done or (self.stop_at_step is not None and step >= self.stop_at_step)
+        self.step_stamp_ns = None if stop else stamp_ns(header.stamp)
         self._outbox = outbox
         self._send()
         if self.done:
             self.get_logger().info(f'{state.scene_id}: the log ends at step {step}, episode done '
-                                   f'({self.commands_applied} commands applied)')
+                                   f'({self.commands_applied} commands applied'
+                                   + (f', {self.missed_steps} steps missed their command)'
+                                      if self.realtime else ')'))
 
     def _send(self):
         for publisher, msg in self._outbox:
