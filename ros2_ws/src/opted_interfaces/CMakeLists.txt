@@ -17,6 +17,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/NavigationCommand.msg"
   "msg/SteeringReport.msg"
   "msg/EpisodeStatus.msg"
+  "msg/StudentSample.msg"
   "srv/LabelState.srv"
   DEPENDENCIES builtin_interfaces std_msgs
 )

@@ -21,6 +21,7 @@ setup(
             'demo = opted_trainer.ros.demo_graph:main',
             'graph = opted_trainer.ros.graph:main',
             'recorder = opted_trainer.ros.recorder:main',
+            'trainer = opted_trainer.ros.trainer_node:main',
         ],
     },
 )

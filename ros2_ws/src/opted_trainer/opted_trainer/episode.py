@@ -93,13 +93,21 @@ class Recording:
 
     def driven(self, bank, vehicle, warmup_steps: int = 0) -> Driven:
         """The episode as closed_loop.drive records one (bank: the one-scene bank driven)."""
-        total, n = int(bank.agent_xy.shape[1]), self.steps
-        pose = self.rear_axle()
-        xy, yaw = np.zeros((1, total, 2)), np.zeros((1, total))
-        alive = np.zeros((1, total), bool)
-        collision, offroad = np.zeros((1, total), np.int8), np.zeros((1, total), bool)
-        xy[0, :n] = rear_axle_to_centre(pose[:, :2], pose[:, 2], vehicle)
-        yaw[0, :n], alive[0, :n] = pose[:, 2], True
-        collision[0, :n] = [self.status[t].collision for t in range(n)]
-        offroad[0, :n] = [self.status[t].offroad for t in range(n)]
-        return Driven.of(bank, xy, yaw, alive, collision, offroad, warmup_steps)
+        return driven_of([self], bank, vehicle, warmup_steps)
+
+
+def driven_of(recordings: list[Recording], bank, vehicle, warmup_steps: int = 0) -> Driven:
+    """Episodes as closed_loop.drive records a batch: recording i drove scene i of `bank`."""
+    if len(recordings) != bank.num_scenes:
+        raise ValueError(f'driven_of: {len(recordings)} recordings for {bank.num_scenes} scenes')
+    count, total = len(recordings), int(bank.agent_xy.shape[1])
+    xy, yaw = np.zeros((count, total, 2)), np.zeros((count, total))
+    alive = np.zeros((count, total), bool)
+    collision, offroad = np.zeros((count, total), np.int8), np.zeros((count, total), bool)
+    for i, recording in enumerate(recordings):
+        n, pose = recording.steps, recording.rear_axle()
+        xy[i, :n] = rear_axle_to_centre(pose[:, :2], pose[:, 2], vehicle)
+        yaw[i, :n], alive[i, :n] = pose[:, 2], True
+        collision[i, :n] = [recording.status[t].collision for t in range(n)]
+        offroad[i, :n] = [recording.status[t].offroad for t in range(n)]
+    return Driven.of(bank, xy, yaw, alive, collision, offroad, warmup_steps)

@@ -130,7 +130,7 @@ class RolloutBuffer:
         self.rollouts = [dict(r) for r in state['rollouts']]
 
 
-def _fill_invalid(target: np.ndarray, valid: np.ndarray) -> np.ndarray:
+def fill_invalid(target: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Invalid waypoints take the last valid one before them (their loss weight is 0 anyway)."""
     out = target.copy()
     for k in range(1, target.shape[1]):
@@ -152,6 +152,38 @@ def logged_continuation(bank: SceneBank, sim: Simulator, scenes: np.ndarray, ste
     xy = np.stack([sim.log_ego_state(scenes, np.minimum(tgt[:, k], last))[:, :2]
                    for k in range(len(offs))], axis=1)
     return to_local(pose, xy), valid
+
+
+def logged_targets(config: OptedConfig, bank: SceneBank, sim: Simulator, scenes: np.ndarray,
+                   steps: np.ndarray, times: np.ndarray, ego: np.ndarray, plan: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The baselines' targets at B states (scenes, log steps, (B, 6) ego; plan (B, K, 2) the
+    student's): 'bc' the logged continuation; 'road' RoaD's recovery onto it where the plan left
+    it. Returns (target, valid, recovering (B,) bool: the states whose recovery is executed)."""
+    if config.method not in ('bc', 'road'):
+        raise ValueError(f"logged_targets: method '{config.method}' has no logged target")
+    target, valid = logged_continuation(bank, sim, scenes, steps, times, ego)
+    recovering = np.zeros(len(scenes), bool)
+    if config.method == 'road':
+        target, recovering = recovery_targets(plan, target, times, config.road_threshold_m,
+                                              config.road_blend_s)
+    return target, valid, recovering
+
+
+def episode_rollout(states: list[dict]) -> dict[str, torch.Tensor]:
+    """One episode's visited states, each a dict of latent (L,), speed, accel, command, target
+    (K, 2), valid (K,), in visiting order -> the buffer's rollout (invalid waypoints filled)."""
+    if not states:
+        raise ValueError('episode_rollout: an episode without a labelled state')
+    target = np.array([np.asarray(q['target'], np.float64) for q in states])
+    valid = np.array([np.asarray(q['valid'], bool) for q in states])
+    return {
+        'latent': torch.stack([torch.as_tensor(q['latent']) for q in states]).float(),
+        'speed': torch.tensor(np.array([q['speed'] for q in states]), dtype=torch.float32),
+        'accel': torch.tensor(np.array([q['accel'] for q in states]), dtype=torch.float32),
+        'command': torch.tensor(np.array([q['command'] for q in states]), dtype=torch.int64),
+        'target': torch.tensor(fill_invalid(target, valid), dtype=torch.float32),
+        'valid': torch.tensor(valid, dtype=torch.bool)}
 
 
 def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.ndarray,
@@ -189,16 +221,14 @@ def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.nda
                 labels = labeller.label(scenes, tsteps, ego, times)
                 target, valid = labels.waypoints, labels.valid
             else:
-                target, valid = logged_continuation(bank, sim, scenes, tsteps, times, ego)
+                target, valid, rec = logged_targets(config, bank, sim, scenes, tsteps, times,
+                                                    ego, step.plan[live])
                 if config.method == 'road':
-                    target, rec = recovery_targets(step.plan[live], target, times,
-                                                   config.road_threshold_m, config.road_blend_s)
                     recovering += float(rec.sum())
                     # RoaD executes the recovery: the car is steered back onto the log.
                     executed = step.plan.copy()
                     executed[live[rec]] = target[rec]
             label_s += time.perf_counter() - t0
-            target = _fill_invalid(target, valid)
             obs = step.obs
             for j, i in enumerate(live):
                 parts[i].append({'latent': step.latent[i], 'speed': obs.speed[i],
@@ -210,19 +240,22 @@ def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.nda
         else:
             actions, _ = driver.control(sim, executed)
         sim.step(actions)
-    rollouts = []
-    for p in parts:
-        if p:
-            rollouts.append({
-                'latent': torch.stack([q['latent'] for q in p]).float(),
-                'speed': torch.tensor(np.array([q['speed'] for q in p]), dtype=torch.float32),
-                'accel': torch.tensor(np.array([q['accel'] for q in p]), dtype=torch.float32),
-                'command': torch.tensor(np.array([q['command'] for q in p]), dtype=torch.int64),
-                'target': torch.tensor(np.array([q['target'] for q in p]), dtype=torch.float32),
-                'valid': torch.tensor(np.array([q['valid'] for q in p]), dtype=torch.bool)})
+    rollouts = [episode_rollout(p) for p in parts if p]
     total = time.perf_counter() - started
     return rollouts, {'states': states, 'collect_s': total - label_s, 'label_s': label_s,
                       'recovering_fraction': recovering / max(states, 1)}
+
+
+def decoder_optimiser(model, config: OptedConfig) -> torch.optim.Optimizer:
+    """AdamW over the decoder only (the backbone is frozen: its latents are cached)."""
+    model.freeze_backbone(True)
+    return torch.optim.AdamW(model.decoder_parameters, lr=config.lr, weight_decay=1e-4)
+
+
+def episode_schedule(num_scenes: int, epochs: int, seed: int) -> np.ndarray:
+    """Scene order of a run: a seeded permutation of the scenes per epoch."""
+    order = np.random.default_rng(seed).permutation
+    return np.concatenate([order(num_scenes) for _ in range(epochs)])
 
 
 def update(model, optimiser, buffer: RolloutBuffer, config: OptedConfig,
@@ -245,12 +278,17 @@ def update(model, optimiser, buffer: RolloutBuffer, config: OptedConfig,
     return losses
 
 
-@torch.no_grad()
 def buffer_loss(model, buffer: RolloutBuffer, config: OptedConfig) -> float:
     """The decoder's loss on every state of the buffer (deterministic for LTF)."""
+    return rollouts_loss(model, buffer.rollouts, config)
+
+
+@torch.no_grad()
+def rollouts_loss(model, rollouts: list[dict], config: OptedConfig) -> float:
+    """The decoder's loss on every state of these rollouts (deterministic for LTF)."""
     alpha = torch.as_tensor(horizon_weights(model.config.times, config.consumed_s,
                                             config.consumed_weight), dtype=torch.float32)
-    cat = {f: torch.cat([r[f] for r in buffer.rollouts]) for f in buffer.FIELDS}
+    cat = {f: torch.cat([r[f] for r in rollouts]) for f in RolloutBuffer.FIELDS}
     torch.manual_seed(0)
     return float(model.loss(cat['latent'], cat['speed'], cat['accel'], cat['command'],
                             cat['target'], alpha[None] * cat['valid'].float()))
@@ -263,14 +301,11 @@ class OptedTrainer:
                  config: OptedConfig, sim_config: SimConfig = SimConfig()):
         self.model, self.driver, self.labeller, self.bank = model, driver, labeller, bank
         self.config, self.sim_config = config, sim_config
-        model.freeze_backbone(True)
-        self.optimiser = torch.optim.AdamW(model.decoder_parameters, lr=config.lr,
-                                           weight_decay=1e-4)
+        self.optimiser = decoder_optimiser(model, config)
         self.buffer = RolloutBuffer(config.buffer_rollouts)
         self.rng = np.random.default_rng(config.seed)
         self.iteration, self.episodes = 0, 0
-        order = np.random.default_rng(config.seed).permutation
-        self.schedule = np.concatenate([order(bank.num_scenes) for _ in range(config.epochs)])
+        self.schedule = episode_schedule(bank.num_scenes, config.epochs, config.seed)
 
     @property
     def total_iterations(self) -> int:

@@ -59,8 +59,13 @@ def recording_of(bag: Bag) -> Recording:
     """The episode in the bag, as the graph's EpisodeRecorder filled it (by message type, so
     remapped topic names do not matter)."""
     recording = Recording()
+    last_step = None
     for m in bag.messages:
         if m.msgtype == SCENE_STATE:
+            if last_step is not None and m.msg.step < last_step:    # (a re-sent state repeats)
+                raise ValueError(f'{bag.path}: more than one episode (a bag of `opted graph '
+                                 '--train`); replay scores a one-episode bag')
+            last_step = m.msg.step
             recording.add_scene_state(m.msg)
         elif m.msgtype == EPISODE_STATUS:
             recording.add_episode_status(m.msg)

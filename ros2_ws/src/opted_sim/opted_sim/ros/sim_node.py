@@ -6,7 +6,10 @@ applies it with `Simulator.step` and publishes step t + 1. Step 0 goes out on `~
 start-up with `autostart`, once a controller publishes on `~/input/control`). A state whose
 command has not come within `resend_s` (wall time) is published again with the same stamp, so a
 message lost while the graph connects does not stall it; downstream nodes treat a repeated stamp
-as a repeat. The episode ends with the log (`EpisodeStatus.done`); infractions do not end it.
+as a repeat. The episode ends with the log (`EpisodeStatus.done`), or at `max_episode_steps`;
+infractions do not end it. `follow_log` puts the ego back on its logged state after every step
+(the states behaviour cloning trains at: `opted graph --train bc`). In process, `select_scene`
+switches to another ego-episode of the scene set for the next `start_episode`.
 
 Outputs per state (QoS reliable, volatile, depth 10: lockstep must not drop a step), all stamped
 with the state's sim time:
@@ -39,6 +42,7 @@ from opted_interfaces.msg import (
 )
 from rclpy.clock import Clock as RosClock, ClockType
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
@@ -75,6 +79,11 @@ class SimNodeConfig:
     mode: str = field(default='lockstep', metadata={
         'doc': "lockstep: step on the command of the current state; realtime: step every "
                "sim.dt of wall time with the latest command, counting late commands as missed"})
+    max_episode_steps: int = field(default=0, metadata={
+        'doc': 'the episode is done at this step (short training episodes); 0: at the log end'})
+    follow_log: bool = field(default=False, metadata={
+        'doc': 'put the ego back on its logged state after every step (a command only moves '
+               'time on): the states behaviour cloning collects at'})
 
 
 MODES = ('lockstep', 'realtime')
@@ -114,10 +123,11 @@ class SimNode(Node):
         if not 0 <= self.settings.scene_index < len(scenes):
             raise ValueError(f'scene_index: {self.settings.scene_index} outside the '
                              f'{len(scenes)} scenes of {self.settings.scenes}')
-        self.scene = scenes[self.settings.scene_index]
-        self.bank = pack_scenes([self.scene])
-        self.sim = Simulator(self.bank, 1, sim_config)
-        self.renderer = Rasterizer([self.scene])
+        self.scenes = scenes
+        self.sim_config = sim_config
+        self.follow_log = self.settings.follow_log
+        self.max_episode_steps = self.settings.max_episode_steps
+        self._load_scene(self.settings.scene_index)
 
         self.clock_pub = self.create_publisher(Clock, '/clock', LOCKSTEP_QOS)
         self.image_pubs = [self.create_publisher(Image, f'~/output/{c.name}/image', LOCKSTEP_QOS)
@@ -161,6 +171,23 @@ class SimNode(Node):
             f'{"start" if self.settings.autostart else "be reset"}')
 
     # ------------------------------------------------------------------------------ episode
+    def _load_scene(self, index: int) -> None:
+        self.scene_index = index
+        self.scene = self.scenes[index]
+        self.bank = pack_scenes([self.scene])
+        self.sim = Simulator(self.bank, 1, self.sim_config)
+        self.renderer = Rasterizer([self.scene])
+
+    def select_scene(self, index: int) -> None:
+        """Drive ego-episode `index` of the scene set from the next `start_episode` on (in
+        process: `opted graph --train` walks its scenes so); the current episode stops."""
+        if not 0 <= index < len(self.scenes):
+            raise ValueError(f'scene_index: {index} outside the {len(self.scenes)} scenes')
+        self.pause()
+        if index != self.scene_index:
+            self._load_scene(index)
+        self.set_parameters([Parameter('scene_index', value=index)])
+
     def start_episode(self) -> None:
         """Reset to the log's first state and publish it (step 0)."""
         self.sim.reset(np.array([0]))
@@ -204,7 +231,17 @@ class SimNode(Node):
                 f'command for step {int(self.sim.state.t[0])} is not finite (acceleration '
                 f'{msg.acceleration}, steering_angle {msg.steering_angle}): not applied')
             return
-        self.sim.step(np.array([[msg.acceleration, msg.steering_angle]]))
+        self._advance((msg.acceleration, msg.steering_angle))
+
+    def _advance(self, action) -> None:
+        """Apply one command and publish the next state."""
+        self.sim.step(np.array([action], np.float64))
+        if self.follow_log:
+            # As opted.collect does for BC: the next state is the logged one.
+            scene = self.sim.state.scene
+            t = np.minimum(self.sim.state.t, self.bank.num_steps[scene] - 1)
+            self.sim.set_ego_state(np.array([0]), scene, t, self.sim.log_ego_state(scene, t),
+                                   reset_episode=False)
         self.commands_applied += 1
         self._publish_state()
 
@@ -227,9 +264,7 @@ class SimNode(Node):
         else:
             action = self._latest_command
         self._command_in_time = False
-        self.sim.step(np.array([action], np.float64))
-        self.commands_applied += 1
-        self._publish_state()
+        self._advance(action)
 
     # ------------------------------------------------------------------------------ outputs
     def _publish_state(self):
@@ -239,7 +274,8 @@ class SimNode(Node):
         header = state.header
         ego = sim.state.ego[0]
         m = sim.measurements
-        self.done = step >= int(self.bank.num_steps[0]) - 1
+        self.done = step >= int(self.bank.num_steps[0]) - 1 or (
+            self.max_episode_steps > 0 and step >= self.max_episode_steps)
         collision = int(m.collision[0])
         status = EpisodeStatus(header=header, scene_id=state.scene_id, step=step,
                                collision=collision,

@@ -6,8 +6,13 @@ size the student was trained on), `~/input/odometry` (nav_msgs/Odometry: speed i
 twist.linear.x), `~/input/acceleration` (geometry_msgs/AccelWithCovarianceStamped: accel.linear.x),
 `~/input/navigation_command` (opted_interfaces/NavigationCommand). Output `~/output/plan`
 (opted_interfaces/WaypointPlan, frame `base_link`, stamped with the observation's stamp).
-`~/input/decoder_weights` (std_msgs/String: path of a student checkpoint of the same
-architecture) replaces the planning decoder's weights between two steps.
+`~/output/sample` (opted_interfaces/StudentSample, same stamp): the backbone latent, speed,
+acceleration and command the decoder read and the plan, per observation (what the OPTED trainer
+pairs with the state's label). `~/input/decoder_weights` (std_msgs/String: path of a student
+checkpoint of the same architecture) replaces the planning decoder's weights between two steps
+(a callback between two observations: no step is dropped); after a successful load the path is
+echoed on `~/output/decoder_weights_loaded` (std_msgs/String), so the sender knows which
+weights drive from the next observation on.
 
 The frame history of a video student is `FrameHistory` (what StudentObserver uses); an
 observation stamped before the previous one starts a new episode (the history restarts); one
@@ -21,7 +26,7 @@ import numpy as np
 import torch
 from geometry_msgs.msg import AccelWithCovarianceStamped
 from nav_msgs.msg import Odometry
-from opted_interfaces.msg import NavigationCommand, Waypoint, WaypointPlan
+from opted_interfaces.msg import NavigationCommand, StudentSample, Waypoint, WaypointPlan
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
@@ -81,9 +86,14 @@ class StudentNode(Node):
         self.create_subscription(String, '~/input/decoder_weights', self._on_decoder_weights,
                                  LOCKSTEP_QOS)
         self.plan_pub = self.create_publisher(WaypointPlan, '~/output/plan', LOCKSTEP_QOS)
+        self.sample_pub = self.create_publisher(StudentSample, '~/output/sample', LOCKSTEP_QOS)
+        self.loaded_pub = self.create_publisher(String, '~/output/decoder_weights_loaded',
+                                                LOCKSTEP_QOS)
         self.last_stamp_ns: int | None = None
         self.last_plan: WaypointPlan | None = None
+        self.last_sample: StudentSample | None = None
         self.observations = 0
+        self.decoder_loads = 0
         self.get_logger().info(f'{cfg.kind} student from {self.settings.checkpoint}, cameras '
                                f'{[c.name for c in self.cameras]}')
 
@@ -99,7 +109,8 @@ class StudentNode(Node):
 
     def _on_observation(self, stamp: int, msgs: dict):
         if stamp == self.last_stamp_ns and self.last_plan is not None:
-            self.plan_pub.publish(self.last_plan)       # a repeated state: the same plan
+            self.sample_pub.publish(self.last_sample)   # a repeated state: the same plan
+            self.plan_pub.publish(self.last_plan)
             return
         if self.last_stamp_ns is not None and stamp < self.last_stamp_ns:
             self.get_logger().info('observation older than the last one: a new episode')
@@ -111,17 +122,22 @@ class StudentNode(Node):
             return
         with torch.inference_mode():
             self.model.eval()
-            plan = self.model.plan(self.model.encode(obs.frames),
-                                   *measurements_to_tensors(obs)).double().numpy()[0]
+            latent = self.model.encode(obs.frames)
+            plan = self.model.plan(latent, *measurements_to_tensors(obs)).double().numpy()[0]
         if not np.all(np.isfinite(plan)):
             self.get_logger().warning(f'the student planned a non-finite waypoint at {stamp} ns')
         msg = WaypointPlan()
         msg.header.stamp, msg.header.frame_id = time_from_ns(stamp), BASE_LINK
         msg.waypoints = [Waypoint(t=float(t), x=float(x), y=float(y))
                          for t, (x, y) in zip(self.times, plan)]
-        self.last_stamp_ns, self.last_plan = stamp, msg
+        sample = StudentSample(header=msg.header, speed=float(obs.speed[0]),
+                               acceleration=float(obs.accel[0]), command=int(obs.command[0]),
+                               plan=msg)
+        sample.latent = latent[0].float().numpy()
+        self.last_stamp_ns, self.last_plan, self.last_sample = stamp, msg, sample
         self.observations += 1
-        self.plan_pub.publish(msg)
+        self.sample_pub.publish(sample)       # before the plan: the trainer holds it when the
+        self.plan_pub.publish(msg)            # plan moves the controller (and the simulator)
 
     def _on_decoder_weights(self, msg: String):
         """Load the decoder (everything but the backbone) of a checkpoint of the same student."""
@@ -135,7 +151,9 @@ class StudentNode(Node):
             return
         decoder = {k: v for k, v in other.state_dict().items() if not k.startswith('backbone.')}
         self.model.load_state_dict(decoder, strict=False)
+        self.decoder_loads += 1
         self.get_logger().info(f'decoder weights loaded from {msg.data}')
+        self.loaded_pub.publish(String(data=msg.data))
 
 
 def main(args=None):

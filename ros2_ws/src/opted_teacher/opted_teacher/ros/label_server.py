@@ -1,7 +1,10 @@
 """Teacher node: answers LabelState service calls with a labeller's plan at the student's state.
 
 Service `~/label_state` (opted_interfaces/srv/LabelState). The node only converts messages and
-validates; the labelling itself is the pure core in `opted_teacher.labeller`.
+validates; the labelling itself is the pure core in `opted_teacher.labeller`. A state whose log
+ends before the last waypoint time is refused (STATUS_INVALID_REQUEST) unless the request sets
+`allow_partial`: then it is answered with the waypoints the labeller reached and `valid` false
+beyond them (the OPTED trainer asks so; those waypoints get no loss weight).
 """
 from __future__ import annotations
 
@@ -57,7 +60,7 @@ class LabelServer(Node):
         except LabelRequestError as exc:
             response.status, response.message = LabelState.Response.STATUS_INVALID_REQUEST, str(exc)
             return response
-        if not batch.valid[0].all():
+        if not batch.valid[0].all() and not request.allow_partial:
             response.status = LabelState.Response.STATUS_INVALID_REQUEST
             response.message = ('waypoint_times: the scene log ends before '
                                 f'{times[0][~batch.valid[0]][0]:.2f} s')
@@ -65,6 +68,7 @@ class LabelServer(Node):
         response.plan.waypoints = [
             Waypoint(t=float(t), x=float(x), y=float(y))
             for t, (x, y) in zip(times[0], batch.waypoints[0])]
+        response.valid = [bool(v) for v in batch.valid[0]]
         mean, std = batch.action_mean[0], batch.action_std[0]
         response.action = ActionDistribution(
             acceleration_mean=float(mean[0]), steering_mean=float(mean[1]),

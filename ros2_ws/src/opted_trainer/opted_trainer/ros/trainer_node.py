@@ -1,0 +1,451 @@
+"""Trainer node (`/trainer`): OPTED fine-tuning of the student's decoder from the driving graph.
+
+The node only pairs, converts and schedules; the learning is the pure core in
+`opted_trainer.opted` (RolloutBuffer, `episode_rollout`, `logged_targets`, `update`,
+`buffer_loss`), exactly what `opted finetune` runs in process.
+
+Pairing. Per state the trainer takes three messages with the same header stamp (StampSync):
+the student's `StudentSample` (backbone latent, speed, acceleration, command and plan it used),
+the simulator's `SceneState` (scene_id, log step, ego: the state to label) and its
+`EpisodeStatus` (done). In lockstep each topic arrives in order, so the triples complete in step
+order; a stamp seen before in the episode is a repeat (ignored); a stamp older than the last
+starts a new episode. Every state but the done one (the log's last, which takes no command)
+becomes one buffer entry, as in `opted.collect`.
+
+Labels. `opted`: the trainer asks the teacher's LabelState service at the state (waypoint_times =
+the student's, `allow_partial`: near the log's end the waypoints the teacher could not reach
+come back invalid and get no loss weight). Calls are asynchronous: driving never waits for a
+label. A call not answered within `label_timeout_s` (wall time) is dropped and sent again, and
+while the service is gone (teacher stopped or restarted) the requests wait and go out once it
+is back: no pair is lost. A label the service refuses (unknown scene, invalid state) is kept
+with every waypoint invalid and counted as `unlabelled`. `bc` / `road`: the target is the
+logged continuation from the scene bank (`opted.logged_targets`; RoaD's recovery for `road`),
+computed at once; no service.
+
+Episodes. When an episode's done state has come and all its labels are in, its rollout goes
+into the RolloutBuffer (`mode` train; the mode in force when the episode began counts); every
+`opted.scenes_per_iteration` episodes the core's `update` trains the decoder, the student is
+saved to `<run_dir>/student.pt` (save_student, atomic) and that path is published on
+`~/output/decoder_weights`; the student node loads the decoder between two steps and echoes the
+path on its `decoder_weights_loaded` topic (`weights_pending` until then). Mode `eval`: the
+same pairing and labels, the episode's metrics only; no buffer, no update, no weights. Each
+finished episode's metrics go to `~/output/episode` (std_msgs/String, one JSON object) and a
+row of `<run_dir>/log.csv`.
+
+RoaD executes its recovery: with `opted.method` road the controller tracks `~/output/plan`
+(the recovery plan where the student's plan left the log by more than `opted.road_threshold_m`,
+else the student's plan; in eval mode always the student's), which the graph remaps to the
+controller's plan input. For the other methods `~/output/plan` carries the student's plan and
+nobody needs to listen.
+
+Topics (QoS reliable, volatile, depth 10): inputs `~/input/sample` (StudentSample),
+`~/input/scene_state` (SceneState), `~/input/episode_status` (EpisodeStatus),
+`~/input/decoder_weights_loaded` (std_msgs/String); outputs `~/output/decoder_weights`
+(std_msgs/String, path), `~/output/plan` (WaypointPlan), `~/output/episode` (std_msgs/String).
+Service client: `label_service` (default `/teacher/label_state`, opted only).
+Parameters: TrainerNodeConfig below and `opted.*` (OptedConfig); `mode` may be set while running.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from opted_interfaces.msg import EpisodeStatus, SceneState, StudentSample, Waypoint, WaypointPlan
+from opted_interfaces.srv import LabelState
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from std_msgs.msg import String
+
+from opted_sim.paths import repo_root
+from opted_sim.ros.lifecycle import run_node
+from opted_sim.ros.params import declare_config
+from opted_sim.ros.sync import LOCKSTEP_QOS, StampSync
+from opted_sim.scenes.model import Scene
+from opted_student.models import load_student, save_student
+from opted_trainer.opted import (
+    OptedConfig, RolloutBuffer, buffer_loss, decoder_optimiser, episode_rollout, logged_targets,
+    rollouts_loss, update,
+)
+
+MODES = ('train', 'eval')
+DEFAULT_CHECKPOINT = repo_root() / 'checkpoints' / 'student-ltf' / 'student.pt'
+LOG_FIELDS = ('episode', 'mode', 'scene_id', 'states', 'unlabelled', 'label_timeouts',
+              'episode_s', 'loss', 'plan_target_m', 'recovering_fraction', 'iteration',
+              'loss_first', 'loss_last', 'buffer_loss_before', 'buffer_loss_after', 'update_s',
+              'buffer_rollouts', 'buffer_states')
+
+
+@dataclass(frozen=True)
+class TrainerNodeConfig:
+    checkpoint: str = field(default=str(DEFAULT_CHECKPOINT), metadata={
+        'doc': "student checkpoint the decoder starts from (the student node's)"})
+    mode: str = field(default='train', metadata={
+        'doc': "train: buffer, updates, weights; eval: the episodes' metrics only"})
+    run_dir: str = field(default='', metadata={
+        'doc': 'folder for student.pt (the published weights) and log.csv; needed to train'})
+    scenes: str = field(default='', metadata={
+        'doc': 'scene set of the episodes (bc / road: the logged continuation)'})
+    label_service: str = field(default='/teacher/label_state', metadata={
+        'doc': "the teacher's LabelState service (opted)"})
+    label_timeout_s: float = field(default=5.0, metadata={
+        'doc': 's of wall time before an unanswered label call is sent again'})
+    label_attempts: int = field(default=3, metadata={
+        'doc': 'calls answered STATUS_ERROR before a state is kept unlabelled (timeouts retry '
+               'without limit)'})
+
+
+@dataclass(eq=False)
+class _Episode:
+    number: int
+    mode: str
+    scene_id: str
+    last_stamp: int
+    started: float
+    states: dict = field(default_factory=dict)       # step -> row (target None until labelled)
+    stamps: dict = field(default_factory=dict)       # stamp -> executed plan (repeats)
+    end: int | None = None                           # the done state's step, once seen
+    timeouts: int = 0
+    unlabelled: int = 0
+    recovering: int = 0
+
+
+@dataclass(eq=False)
+class _Label:
+    episode: _Episode
+    step: int
+    request: LabelState.Request
+    future: object = None
+    sent_at: float = 0.0
+    attempts: int = 0
+    errors: int = 0
+
+
+def plan_xy(plan: WaypointPlan) -> np.ndarray:
+    return np.array([[w.x, w.y] for w in plan.waypoints], np.float64).reshape(-1, 2)
+
+
+class TrainerNode(Node):
+    def __init__(self, scenes: Sequence[Scene] | None = None, opted: OptedConfig | None = None,
+                 **kwargs):
+        """scenes: the episodes' scenes in process (bc / road; else the `scenes` parameter);
+        opted: defaults of the `opted.*` parameters."""
+        super().__init__('trainer', **kwargs)
+        self.settings = declare_config(self, TrainerNodeConfig)
+        self.config = declare_config(self, OptedConfig, 'opted.', opted)
+        if self.settings.mode not in MODES:
+            raise ValueError(f"mode: '{self.settings.mode}', expected one of {MODES}")
+        self.mode = self.settings.mode
+        self.run_dir = Path(self.settings.run_dir) if self.settings.run_dir else None
+        if self.mode == 'train' and self.run_dir is None:
+            raise ValueError("run_dir: training writes the published weights there; give one")
+        if self.run_dir is not None:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.model, _ = load_student(self.settings.checkpoint)
+        self.times = np.asarray(self.model.config.times, np.float64)
+        self.optimiser = decoder_optimiser(self.model, self.config)
+        self.buffer = RolloutBuffer(self.config.buffer_rollouts)
+        self.rng = np.random.default_rng(self.config.seed)
+        self.bank = self.sim = None
+        if self.config.method in ('bc', 'road'):
+            self._load_bank(scenes)
+
+        self.sync = StampSync(('sample', 'scene_state', 'episode_status'), self._on_state)
+        self.create_subscription(StudentSample, '~/input/sample', self.sync.callback('sample'),
+                                 LOCKSTEP_QOS)
+        self.create_subscription(SceneState, '~/input/scene_state',
+                                 self.sync.callback('scene_state'), LOCKSTEP_QOS)
+        self.create_subscription(EpisodeStatus, '~/input/episode_status',
+                                 self.sync.callback('episode_status'), LOCKSTEP_QOS)
+        self.create_subscription(String, '~/input/decoder_weights_loaded', self._on_loaded,
+                                 LOCKSTEP_QOS)
+        self.weights_pub = self.create_publisher(String, '~/output/decoder_weights',
+                                                 LOCKSTEP_QOS)
+        self.plan_pub = self.create_publisher(WaypointPlan, '~/output/plan', LOCKSTEP_QOS)
+        self.episode_pub = self.create_publisher(String, '~/output/episode', LOCKSTEP_QOS)
+        self.client = self.create_client(LabelState, self.settings.label_service) \
+            if self.config.method == 'opted' else None
+        # Wall time: sim time stands still between episodes and while labels are awaited.
+        self.create_timer(0.05, self._service_labels, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.add_on_set_parameters_callback(self._on_parameters)
+
+        self.current: _Episode | None = None
+        self.closing: list[_Episode] = []      # ended, waiting for labels (in order)
+        self.labels: dict[tuple[int, int], _Label] = {}
+        self.started_episodes = 0
+        self.episodes_finished = 0
+        self.episodes_trained = 0
+        self.iteration = 0
+        self.weights_published = 0
+        self.weights_loaded = 0
+        self.label_calls = 0
+        self.label_timeouts = 0
+        self.history: list[dict] = []
+        self._waiting_logged = 0.0
+        self.get_logger().info(
+            f'{self.config.method} trainer ({self.mode}) for {self.settings.checkpoint}'
+            + (f', labels from {self.client.srv_name}' if self.client else '')
+            + (f', run folder {self.run_dir}' if self.run_dir else ''))
+
+    def _load_bank(self, scenes):
+        from opted_sim.bank import pack_scenes
+        from opted_sim.scenes.sources import load_scene_set
+        from opted_sim.simulator import Simulator
+        if scenes is None:
+            if not self.settings.scenes:
+                raise ValueError(f"scenes: method '{self.config.method}' needs the scene set "
+                                 "for the logged continuation")
+            scenes = load_scene_set(self.settings.scenes)
+        unique = list({s.scene_id: s for s in scenes}.values())
+        self.bank = pack_scenes(unique)
+        self.sim = Simulator(self.bank, 1)
+        self.scene_index = {sid: i for i, sid in enumerate(self.bank.scene_ids)}
+
+    # ---------------------------------------------------------------------------- state
+    @property
+    def in_flight(self) -> int:
+        """Label calls sent and not answered yet."""
+        return sum(1 for r in self.labels.values() if r.future is not None)
+
+    @property
+    def weights_pending(self) -> bool:
+        """Published weights the student has not confirmed loading."""
+        return self.weights_loaded < self.weights_published
+
+    @property
+    def idle(self) -> bool:
+        """No episode open or waiting for labels, and the student has the latest weights."""
+        return self.current is None and not self.closing and not self.weights_pending
+
+    def _on_parameters(self, params):
+        for p in params:
+            if p.name == 'mode':
+                if p.value not in MODES:
+                    return SetParametersResult(successful=False,
+                                               reason=f'mode: expected one of {MODES}')
+                if p.value == 'train' and self.run_dir is None:
+                    return SetParametersResult(successful=False, reason='run_dir is not set')
+        for p in params:
+            if p.name == 'mode':
+                self.mode = p.value
+        return SetParametersResult(successful=True)
+
+    def _on_loaded(self, msg: String):
+        self.weights_loaded += 1
+
+    # ---------------------------------------------------------------------------- pairing
+    def _on_state(self, stamp: int, msgs: dict):
+        sample, state, status = msgs['sample'], msgs['scene_state'], msgs['episode_status']
+        ep = self.current
+        if ep is not None and stamp in ep.stamps:
+            if ep.stamps[stamp] is not None:
+                self.plan_pub.publish(ep.stamps[stamp])      # a repeated state: the same plan
+            return
+        if ep is None or stamp < ep.last_stamp or state.scene_id != ep.scene_id:
+            if ep is not None:
+                self.get_logger().warning(
+                    f'episode {ep.number} ({ep.scene_id}) ended without its done state, after '
+                    f'{len(ep.states)} states')
+                self._end(ep, max(ep.states, default=-1) + 1)
+            ep = self.current = _Episode(self.started_episodes, self.mode, state.scene_id,
+                                         stamp, time.monotonic())
+            self.started_episodes += 1
+        ep.last_stamp = stamp
+        executed = sample.plan
+        if status.done:
+            ep.stamps[stamp] = executed
+            self.plan_pub.publish(executed)
+            self._end(ep, int(status.step))
+            return
+        step = int(status.step)
+        plan = plan_xy(sample.plan)
+        row = {'latent': torch.tensor(np.asarray(sample.latent, np.float32)),
+               'speed': float(sample.speed), 'accel': float(sample.acceleration),
+               'command': int(sample.command), 'plan': plan, 'target': None, 'valid': None}
+        ego = state.ego
+        pose = np.array([[ego.x, ego.y, ego.yaw, ego.speed, ego.acceleration,
+                          ego.steering_angle]])
+        if self.config.method == 'opted':
+            self._request_label(ep, step, state)
+        else:
+            scene = self.scene_index.get(state.scene_id)
+            if scene is None:
+                self.get_logger().error(f"scene '{state.scene_id}' is not among the trainer's "
+                                        f'scenes: state {step} kept unlabelled')
+                row['target'], row['valid'] = plan, np.zeros(len(self.times), bool)
+                ep.unlabelled += 1
+            else:
+                target, valid, recovering = logged_targets(
+                    self.config, self.bank, self.sim, np.array([scene]), np.array([step]),
+                    self.times, pose, plan[None])
+                row['target'], row['valid'] = target[0], valid[0]
+                if recovering[0] and ep.mode == 'train':
+                    ep.recovering += 1
+                    executed = WaypointPlan(header=sample.plan.header, waypoints=[
+                        Waypoint(t=float(t), x=float(x), y=float(y))
+                        for t, (x, y) in zip(self.times, target[0])])
+        ep.states[step] = row
+        ep.stamps[stamp] = executed
+        self.plan_pub.publish(executed)
+        self._finish_ready()
+
+    def _end(self, ep: _Episode, end: int):
+        ep.end = end
+        self.closing.append(ep)
+        if self.current is ep:
+            self.current = None
+        self._finish_ready()
+
+    # ---------------------------------------------------------------------------- labels
+    def _request_label(self, ep: _Episode, step: int, state: SceneState):
+        request = LabelState.Request(state=state, waypoint_times=[float(t) for t in self.times],
+                                     allow_partial=True)
+        label = _Label(ep, step, request)
+        self.labels[(ep.number, step)] = label
+        self._send(label)
+
+    def _send(self, label: _Label) -> bool:
+        if not self.client.service_is_ready():
+            return False
+        label.future = self.client.call_async(label.request)
+        label.sent_at = time.monotonic()
+        label.attempts += 1
+        self.label_calls += 1
+        label.future.add_done_callback(lambda f, r=label: self._on_answer(r, f))
+        return True
+
+    def _service_labels(self):
+        """Send what waits for the service; drop and re-send calls past their timeout."""
+        if not self.labels:
+            return
+        now = time.monotonic()
+        waiting, late = 0, []
+        for label in list(self.labels.values()):
+            if label.future is not None and not label.future.done() and \
+                    now - label.sent_at > self.settings.label_timeout_s:
+                self.client.remove_pending_request(label.future)
+                label.future = None
+                label.episode.timeouts += 1
+                self.label_timeouts += 1
+                late.append(label)
+            if label.future is None and not self._send(label):
+                waiting += 1
+        if late:
+            steps = [label.step for label in late]
+            self.get_logger().warning(
+                f'{len(late)} label calls (states {min(steps)}..{max(steps)} of episode '
+                f'{late[0].episode.number}) not answered within {self.settings.label_timeout_s} '
+                f's: sent again' + (f' once {self.client.srv_name} is back' if waiting else ''))
+        if waiting and now - self._waiting_logged > 2.0:
+            self._waiting_logged = now
+            self.get_logger().warning(f'{self.client.srv_name} is not available: {waiting} '
+                                      'label calls wait for it')
+
+    def _on_answer(self, label: _Label, future):
+        key = (label.episode.number, label.step)
+        if self.labels.get(key) is not label or label.future is not future:
+            return                                   # a call replaced by its re-send
+        response = future.result()
+        label.future = None
+        if response is None:
+            return                                   # cancelled: the timer sends it again
+        row = label.episode.states[label.step]
+        k = len(self.times)
+        if response.status == LabelState.Response.STATUS_OK and \
+                len(response.plan.waypoints) == k:
+            row['target'] = plan_xy(response.plan)
+            row['valid'] = np.asarray(response.valid, bool) if len(response.valid) == k else \
+                np.ones(k, bool)
+        elif response.status == LabelState.Response.STATUS_ERROR and \
+                label.errors + 1 < self.settings.label_attempts:
+            label.errors += 1
+            self.get_logger().warning(f'label of state {label.step}: {response.message}; '
+                                      'asking again')
+            return
+        else:
+            self.get_logger().error(
+                f'label of state {label.step} refused (status {response.status}: '
+                f'{response.message}): kept with no valid waypoint')
+            row['target'], row['valid'] = row['plan'], np.zeros(k, bool)
+            label.episode.unlabelled += 1
+        del self.labels[key]
+        self._finish_ready()
+
+    # ---------------------------------------------------------------------------- episodes
+    def _finish_ready(self):
+        while self.closing:
+            ep = self.closing[0]
+            if any(row['target'] is None for row in ep.states.values()):
+                return
+            self.closing.pop(0)
+            self._finish(ep)
+
+    def _finish(self, ep: _Episode):
+        missing = [s for s in range(ep.end) if s not in ep.states]
+        if missing:
+            self.get_logger().error(f'episode {ep.number}: states {missing[:5]}... never paired '
+                                    '(lost messages?)')
+        if not ep.states:
+            self.get_logger().warning(f'episode {ep.number}: no state to learn from')
+            return
+        rows = [ep.states[s] for s in sorted(ep.states)]
+        rollout = episode_rollout(rows)
+        valid = rollout['valid'].numpy()
+        gap = np.linalg.norm(np.array([r['plan'] for r in rows]) - rollout['target'].numpy(),
+                             axis=-1)
+        stats = dict.fromkeys(LOG_FIELDS, '')
+        stats.update({
+            'episode': ep.number, 'mode': ep.mode, 'scene_id': ep.scene_id,
+            'states': len(rows), 'unlabelled': ep.unlabelled, 'label_timeouts': ep.timeouts,
+            'episode_s': round(time.monotonic() - ep.started, 3),
+            'loss': rollouts_loss(self.model, [rollout], self.config),
+            'plan_target_m': float(gap[valid].mean()) if valid.any() else math.nan,
+            'recovering_fraction': ep.recovering / len(rows)})
+        if ep.mode == 'train':
+            self.buffer.add(rollout)
+            self.episodes_trained += 1
+            if self.episodes_trained % self.config.scenes_per_iteration == 0:
+                stats.update(self._update())
+        self.history.append(stats)
+        self.episodes_finished += 1
+        if self.run_dir is not None:
+            from opted_teacher.ppo import write_log_row
+            write_log_row(self.run_dir / 'log.csv', stats)
+        self.episode_pub.publish(String(data=json.dumps(stats)))
+        self.get_logger().info(
+            f"episode {ep.number} ({ep.mode}, {ep.scene_id}): {len(rows)} states, loss "
+            f"{stats['loss']:.3f}" + (f", update {stats['iteration']}: buffer loss "
+                                      f"{stats['buffer_loss_before']:.3f} -> "
+                                      f"{stats['buffer_loss_after']:.3f}"
+                                      if stats['iteration'] != '' else ''))
+
+    def _update(self) -> dict:
+        before = buffer_loss(self.model, self.buffer, self.config)
+        started = time.perf_counter()
+        losses = update(self.model, self.optimiser, self.buffer, self.config, self.rng)
+        seconds = time.perf_counter() - started
+        self.iteration += 1
+        after = buffer_loss(self.model, self.buffer, self.config)
+        self._publish_weights()
+        return {'iteration': self.iteration, 'loss_first': losses[0], 'loss_last': losses[-1],
+                'buffer_loss_before': before, 'buffer_loss_after': after,
+                'update_s': round(seconds, 3), 'buffer_rollouts': len(self.buffer),
+                'buffer_states': self.buffer.states}
+
+    def _publish_weights(self):
+        path = self.run_dir / 'student.pt'
+        save_student(path, self.model, {
+            'finetuned_from': self.settings.checkpoint, 'method': self.config.method,
+            'episodes': self.episodes_trained, 'iteration': self.iteration})
+        self.weights_published += 1
+        self.weights_pub.publish(String(data=str(path)))
+
+
+def main(args=None):
+    return run_node(TrainerNode, args)

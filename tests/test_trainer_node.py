@@ -1,0 +1,278 @@
+"""OPTED fine-tuning through the ROS graph: the trainer node pairs every visited state with its
+label (the teacher's LabelState service for opted, the logged continuation for bc / road), fills
+the core's RolloutBuffer with exactly what the in-process `opted.collect` collects, updates the
+decoder between episodes and the student node drives on with the published weights; a teacher
+stopped mid-episode costs no pair; evaluation mode learns nothing; `opted graph --train`."""
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from hand_scenes import scene_with
+
+pytestmark = pytest.mark.ros
+
+STEPS = 31                 # hand scenes of 3 s: 30 states to label and the last (done) one
+CONFIG = dict(scenes_per_iteration=1, updates_per_iteration=60, batch=64, lr=3e-3)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _scenes():
+    return [dataclasses.replace(scene_with([(30.0, 3.5, 0.0, 4.5, 2.0)], ego_speed=8.0,
+                                           steps=STEPS), scene_id='trainer#a'),
+            dataclasses.replace(scene_with([], ego_speed=5.0, steps=STEPS),
+                                scene_id='trainer#b')]
+
+
+def _small_student(seed=0):
+    from opted_sim.render.camera import CameraSpec
+    from opted_student.models import build_student, ltf_config
+    torch.manual_seed(seed)
+    return build_student(ltf_config(width=16, latent=32, hidden=64,
+                                    camera=CameraSpec(width_px=64, height_px=32)))
+
+
+@pytest.fixture
+def checkpoint(tmp_path):
+    from opted_student.models import save_student
+    path = tmp_path / 'student.pt'
+    save_student(path, _small_student())
+    return path
+
+
+def _labeller(scenes):
+    """The label service's labeller: Lambda driving the log's own actions (LogReplayTeacher)."""
+    from opted_sim.bank import pack_scenes
+    from opted_sim.simulator import Simulator
+    from opted_teacher.lambda_labeller import Lambda, LogReplayTeacher, TeacherLabeller
+    return TeacherLabeller(Lambda(Simulator(pack_scenes(scenes), 1), LogReplayTeacher(), 40))
+
+
+def _graph(checkpoint, scenes, context, method='opted', run_dir=None, **parameters):
+    from rclpy.parameter import Parameter
+
+    from opted_trainer.opted import OptedConfig
+    from opted_trainer.ros.graph import DrivingGraph
+    config = OptedConfig(method=method, **CONFIG)
+    return DrivingGraph(checkpoint, scenes, 0, _labeller(scenes) if method == 'opted' else None,
+                        context=context, trainer=config, run_dir=run_dir,
+                        trainer_parameters=[Parameter(k, value=v) for k, v in parameters.items()])
+
+
+def _decoder(model):
+    return {k: v.detach().clone() for k, v in model.state_dict().items()
+            if not k.startswith('backbone.')}
+
+
+def _collected(checkpoint, scene, method, **overrides):
+    """What the in-process core collects on one scene with the untrained student."""
+    from opted_sim.bank import pack_scenes
+    from opted_sim.render.rasterizer import Rasterizer
+    from opted_sim.simulator import Simulator
+    from opted_student.driver import CameraStudentDriver
+    from opted_student.models import load_student
+    from opted_teacher.lambda_labeller import Lambda, LogReplayTeacher
+    from opted_trainer.opted import OptedConfig, collect
+    model, _ = load_student(checkpoint)
+    bank = pack_scenes([scene])
+    labeller = Lambda(Simulator(bank, 1), LogReplayTeacher(), 40)
+    rollouts, stats = collect(CameraStudentDriver(model, Rasterizer([scene])), labeller, bank,
+                              np.array([0]), OptedConfig(method=method, **CONFIG, **overrides))
+    return rollouts[0], stats
+
+
+def _assert_same_rollout(ours, reference):
+    assert set(ours) == set(reference)
+    for key in ('latent', 'speed', 'accel', 'command', 'valid'):
+        assert torch.equal(ours[key], reference[key]), key
+    # float64 labels in both, stored as float32: the same numbers
+    torch.testing.assert_close(ours['target'], reference['target'], rtol=0, atol=1e-6)
+
+
+def test_opted_through_the_graph_pairs_every_state_learns_and_the_student_reloads(
+        ros_context, checkpoint, tmp_path):
+    from opted_student.models import load_student
+    from opted_trainer.opted import buffer_loss
+    scenes = _scenes()
+    run = tmp_path / 'run'
+    graph = _graph(checkpoint, scenes, ros_context, run_dir=run)
+    trainer, student = graph.trainer, graph.student
+    initial = _decoder(student.model)
+    backbone = {k: v.clone() for k, v in student.model.state_dict().items()
+                if k.startswith('backbone.')}
+    try:
+        started = time.perf_counter()
+        first = graph.drive(0, 'train')
+        first_s = time.perf_counter() - started
+        after_first = _decoder(student.model)
+        trainer_first = _decoder(trainer.model)
+        second = graph.drive(1, 'train')
+    finally:
+        graph.close()
+    print(f'one 31-state OPTED episode through the graph (labels, update, reload): {first_s:.2f} s')
+
+    # One pair per visited state: every state but the last (done) one, in both episodes.
+    assert first.done and second.done and first.steps == second.steps == STEPS
+    assert len(trainer.buffer) == 2
+    assert [len(r['latent']) for r in trainer.buffer.rollouts] == [STEPS - 1, STEPS - 1]
+    assert trainer.buffer.states == 2 * (STEPS - 1)
+    assert [h['unlabelled'] for h in trainer.history] == [0, 0]
+    # ... and exactly the pairs the in-process core collects on the same scene (same student,
+    # same teacher): the student's latent and measurements with the teacher's label at that state.
+    reference, _ = _collected(checkpoint, scenes[0], 'opted')
+    _assert_same_rollout(trainer.buffer.rollouts[0], reference)
+    # near the log's end the teacher cannot reach the late waypoints: partial labels, as in process
+    assert not trainer.buffer.rollouts[0]['valid'][-1].all()
+
+    # The update lowered the decoder's loss on the buffer (the trainer measured it around the
+    # update; recomputed here for the last one against the untrained decoder).
+    h = trainer.history[0]
+    assert h['iteration'] == 1 and h['buffer_loss_after'] < 0.5 * h['buffer_loss_before'], h
+    untrained = _small_student()
+    assert buffer_loss(trainer.model, trainer.buffer, trainer.config) < \
+        0.5 * buffer_loss(untrained, trainer.buffer, trainer.config)
+
+    # The student really loaded each published decoder, and only the decoder.
+    assert trainer.weights_published == trainer.weights_loaded == student.decoder_loads == 2
+    for key, value in after_first.items():
+        torch.testing.assert_close(value, trainer_first[key], rtol=0, atol=0)
+    assert any(not torch.equal(after_first[k], initial[k]) for k in initial)
+    final = _decoder(student.model)
+    assert all(torch.equal(final[k], v) for k, v in _decoder(trainer.model).items())
+    assert all(torch.equal(student.model.state_dict()[k], v) for k, v in backbone.items())
+    # The run folder holds the published weights and a log row per episode.
+    saved, payload = load_student(run / 'student.pt')
+    assert all(torch.equal(_decoder(saved)[k], v) for k, v in final.items())
+    assert payload['method'] == 'opted' and payload['episodes'] == 2
+    rows = (run / 'log.csv').read_text().splitlines()
+    assert len(rows) == 3 and rows[0].startswith('episode,mode,scene_id,states')
+
+
+@pytest.mark.parametrize('method', ['bc', 'road'])
+def test_baselines_through_the_graph_collect_what_the_core_collects(ros_context, checkpoint,
+                                                                    tmp_path, method):
+    """bc drives the logged states (the simulator follows its log), road executes its recovery
+    plans (the controller tracks the trainer's plan): the buffer equals opted.collect's."""
+    scenes = _scenes()
+    graph = _graph(checkpoint, scenes, ros_context, method=method, run_dir=tmp_path / 'run',
+                   **{'opted.road_threshold_m': 0.5})
+    try:
+        recording = graph.drive(0, 'train')
+    finally:
+        graph.close()
+    reference, stats = _collected(checkpoint, scenes[0], method, road_threshold_m=0.5)
+    if method == 'road':
+        assert stats['recovering_fraction'] > 0.0          # recoveries were executed
+    assert recording.steps == STEPS
+    _assert_same_rollout(graph.trainer.buffer.rollouts[0], reference)
+    assert graph.trainer.history[0]['recovering_fraction'] == pytest.approx(
+        stats['recovering_fraction'])
+
+
+def test_a_teacher_stopped_mid_episode_costs_no_pair(ros_context, checkpoint, tmp_path):
+    from opted_teacher.labeller import StudentStates
+    from opted_teacher.ros.label_server import LabelServer
+    scenes = _scenes()
+    graph = _graph(checkpoint, scenes, ros_context, run_dir=tmp_path / 'run',
+                   label_timeout_s=0.3)
+    trainer = graph.trainer
+    fault = {}
+
+    def watch(recording):
+        now = time.monotonic()
+        if 'stopped' not in fault and recording.steps >= 8 and trainer.in_flight:
+            # a call is on its way to the teacher: the teacher goes away with it
+            graph.executor.remove_node(graph.teacher)
+            graph.nodes.remove(graph.teacher)
+            graph.teacher.destroy_node()
+            fault['stopped'], fault['in_flight'] = now, trainer.in_flight
+            fault['step'] = recording.steps
+        elif 'stopped' in fault and 'restarted' not in fault and now - fault['stopped'] >= 1.0:
+            graph.teacher = LabelServer(graph.labeller, context=ros_context)
+            graph.nodes.append(graph.teacher)
+            graph.executor.add_node(graph.teacher)
+            fault['restarted'] = now
+
+    try:
+        recording = graph.drive(0, 'train', watch=watch)
+    finally:
+        graph.close()
+    assert 'restarted' in fault and fault['in_flight'] >= 1, fault
+    assert recording.done and recording.steps == STEPS
+    # The lost call timed out and went out again; every state got its label all the same.
+    assert trainer.label_timeouts >= 1
+    assert trainer.history[0]['states'] == STEPS - 1 and trainer.history[0]['unlabelled'] == 0
+    rollout = trainer.buffer.rollouts[0]
+    assert len(rollout['latent']) == STEPS - 1
+    labeller, times = graph.labeller, trainer.times
+    for step in range(STEPS - 1):
+        ego = recording.states[step].ego
+        label = labeller.label(StudentStates(
+            ('trainer#a',), np.array([step]), np.array([[ego.x, ego.y, ego.yaw, ego.speed,
+                                                         ego.acceleration,
+                                                         ego.steering_angle]])), times[None])
+        valid = label.valid[0]
+        assert torch.equal(rollout['valid'][step], torch.from_numpy(valid)), step
+        np.testing.assert_allclose(rollout['target'][step].numpy()[valid],
+                                   label.waypoints[0][valid], rtol=0, atol=1e-5)
+    assert trainer.iteration == 1 and graph.student.decoder_loads == 1
+
+
+def test_evaluation_mode_scores_and_learns_nothing(ros_context, checkpoint, tmp_path):
+    scenes = _scenes()
+    run = tmp_path / 'run'
+    graph = _graph(checkpoint, scenes, ros_context, run_dir=run)
+    trainer, student = graph.trainer, graph.student
+    initial = _decoder(student.model)
+    try:
+        recording = graph.drive(0, 'eval')
+        scores = graph.evaluate_scenes([1])
+    finally:
+        graph.close()
+    assert recording.steps == STEPS
+    assert [h['mode'] for h in trainer.history] == ['eval', 'eval']
+    assert [h['states'] for h in trainer.history] == [STEPS - 1, STEPS - 1]
+    assert np.isfinite(trainer.history[0]['loss']) and trainer.history[0]['iteration'] == ''
+    assert len(trainer.buffer) == 0 and trainer.iteration == 0
+    assert trainer.weights_published == 0 and student.decoder_loads == 0
+    for model in (trainer.model, student.model):
+        assert all(torch.equal(v, initial[k]) for k, v in _decoder(model).items())
+    assert not (run / 'student.pt').exists()
+    assert scores['states'] == STEPS - 1 and np.isfinite(scores['label_loss'])
+    assert 0.0 <= scores['scene_score'] <= 1.0
+
+
+def test_graph_train_command_writes_its_run_folder(checkpoint, tmp_path):
+    """`opted graph --train` as a user runs it, on two generated scenes, short episodes."""
+    run = tmp_path / 'run'
+    started = time.perf_counter()
+    result = subprocess.run(
+        [sys.executable, '-m', 'opted_trainer.cli', 'graph', '--checkpoint', str(checkpoint),
+         '--train', 'bc', '--scenes', 'gen:target:2', '--eval-scenes', 'gen:target:1:99',
+         '--episodes', '2', '--steps', '15', '--updates-per-iteration', '5', '--batch', '16',
+         '--run-dir', str(run)], capture_output=True, text=True, timeout=300,
+        env={**os.environ, 'OPTED_CACHE_DIR': str(tmp_path / 'cache')})
+    wall = time.perf_counter() - started
+    assert result.returncode == 0, result.stdout + result.stderr
+    print(f'opted graph --train bc, 2 episodes of 15 steps + 2 evaluations: {wall:.1f} s')
+    assert 'Traceback' not in result.stderr
+    scores = json.loads((run / 'eval.json').read_text())
+    assert {'before', 'after', 'episodes'} <= set(scores) and scores['episodes'] == 2
+    assert scores['before']['states'] == scores['after']['states'] == 15
+    rows = (run / 'log.csv').read_text().splitlines()
+    assert len(rows) == 1 + 4                     # eval, two training episodes, eval
+    assert (run / 'student.pt').is_file() and (run / 'args.json').is_file()
+    assert '2 training episodes' in result.stdout
