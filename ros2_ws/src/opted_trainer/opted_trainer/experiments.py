@@ -87,6 +87,9 @@ def table1(argv=None) -> int:
     p.add_argument('--scenes-per-iteration', type=int, default=28)
     p.add_argument('--updates-per-iteration', type=int, default=40)
     p.add_argument('--out', default='table1', help='results/<out>.md and .json')
+    p.add_argument('--finished-only', action='store_true',
+                   help='tabulate the runs that have finished, train nothing (rows name their '
+                        'seed count when it is short of --seeds)')
     args = p.parse_args(argv)
     from opted_sim.render.rasterizer import Rasterizer
     from opted_sim.scenes.sources import load_scene_set
@@ -107,6 +110,8 @@ def table1(argv=None) -> int:
                 if done.exists():
                     per_seed.append(json.loads(done.read_text()))
                     continue
+                if args.finished_only:
+                    continue
                 if method == 'base':
                     model, _ = load_student(STUDENTS[student])
                 else:
@@ -125,6 +130,10 @@ def table1(argv=None) -> int:
                 per_seed.append(result)
                 print(f"{student} {method} seed {seed}: scene score {result['scene_score']:.3f}")
             name = f"{student.upper()} {'base' if method == 'base' else '+ ' + method.upper()}"
+            if not per_seed:
+                continue
+            if method != 'base' and len(per_seed) < args.seeds:
+                name += f' ({len(per_seed)} seed{"s" if len(per_seed) > 1 else ""})'
             raw[name] = per_seed
             if len(per_seed) == 1:
                 rows[name] = {k: {'mean': v} for k, v in per_seed[0].items()}
