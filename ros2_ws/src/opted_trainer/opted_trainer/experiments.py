@@ -347,7 +347,8 @@ def controller_experiment(argv=None) -> int:
     p.add_argument('--before', default=str(STUDENTS['vavam']))
     p.add_argument('--after', default=str(REPO / 'runs' / 'experiments' / 'table1-vavam' /
                                           'vavam-opted-s0' / 'student.pt'),
-                   help='the OPTED fine-tuned student (experiment table1 --out table1-vavam writes it)')
+                   help='the OPTED fine-tuned student (written by experiment table1 '
+                        '--out table1-vavam)')
     p.add_argument('--scenes', default='womd:test')
     p.add_argument('--out', default='controller')
     args = p.parse_args(argv)
