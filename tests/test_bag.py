@@ -63,8 +63,12 @@ def drive(checkpoint, tmp_path_factory, one_thread):
     rclpy.init(context=context)
     teacher = TEACHER if TEACHER.is_file() else None
     try:
+        # No re-sends: on a fresh machine the first step compiles the rasterizer and can outlast
+        # resend_s, and a re-sent step 0 would be recorded twice (correctly, but not what the
+        # exact message counts below are about).
+        from rclpy.parameter import Parameter
         graph = DrivingGraph(checkpoint, SCENES, SCENE_INDEX, teacher=teacher, context=context,
-                             bag=bag)
+                             bag=bag, sim_parameters=[Parameter('resend_s', value=0.0)])
         try:
             recording = graph.run(STEPS)
             driven = recording.driven(graph.sim.bank, graph.sim.sim.vehicle,
