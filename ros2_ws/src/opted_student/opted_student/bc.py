@@ -9,7 +9,6 @@ curve.png and student.pt; re-running the same command resumes.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -20,6 +19,7 @@ import torch
 
 from opted_sim.bank import pack_scenes
 from opted_sim.render.rasterizer import Rasterizer
+from opted_sim.run_folder import pin_settings, save_figure
 from opted_sim.scenes.sources import load_scene_set
 from opted_student.data import LogSamples, ade, constant_velocity
 from opted_student.models import (build_student, ltf_config, measurements_to_tensors,
@@ -104,10 +104,7 @@ def plot_curve(log_path: Path, png: Path):
     for ax in axes:
         ax.set_xlabel('optimiser step')
     fig.tight_layout()
-    tmp = png.with_suffix('.tmp.png')
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    tmp.replace(png)
+    save_figure(fig, png)
 
 
 def main(argv=None) -> int:
@@ -117,18 +114,9 @@ def main(argv=None) -> int:
         return pretrain_action_student(args)
     torch.set_num_threads(args.threads)
     run = args.run_dir
-    run.mkdir(parents=True, exist_ok=True)
     settings = {k: getattr(args, k) for k in SETTINGS}
-    settings_path = run / 'args.json'
-    if settings_path.exists():
-        before = json.loads(settings_path.read_text())
-        for key, value in settings.items():
-            if before.get(key) != value:
-                print(f'pretrain-student: {run} was started with {key}={before.get(key)!r}, not '
-                      f'{value!r}; use another --run-dir', file=sys.stderr)
-                return 2
-    else:
-        settings_path.write_text(json.dumps(settings, indent=1))
+    if not pin_settings(run, settings, 'pretrain-student'):
+        return 2
 
     config = (ltf_config if args.student == 'ltf' else vavam_config)(width=args.width)
     train_scenes = load_scene_set(args.scenes, progress=True)

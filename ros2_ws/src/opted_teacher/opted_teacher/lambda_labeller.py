@@ -14,7 +14,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from opted_sim.simulator import Simulator
+from opted_sim.simulator import SimConfig, Simulator
 from opted_teacher.labeller import (
     LabelBatch, LabelRequestError, StudentStates, UnknownSceneError, validate_times,
 )
@@ -141,3 +141,20 @@ class TeacherLabeller:
             raise LabelRequestError('state.step: outside the scene log')
         labels = self.labeller.label(scenes, steps, states.ego, times)
         return LabelBatch(labels.waypoints, labels.valid, labels.action_mean, labels.action_std)
+
+
+def teacher_sim_config(payload: dict, max_agents: int = 63, max_roads: int = 200) -> SimConfig:
+    """The simulator settings a teacher checkpoint was trained with (its observation size); the
+    defaults stand where the checkpoint does not record them."""
+    sim = payload.get('sim_config', {})
+    return SimConfig(max_agents=int(sim.get('max_agents', max_agents)),
+                     max_roads=int(sim.get('max_roads', max_roads)))
+
+
+def lambda_from_checkpoint(path, bank, horizon_steps: int = 40) -> Lambda:
+    """Lambda over `bank` with the frozen teacher of a checkpoint, in the simulator settings it
+    was trained with."""
+    from opted_teacher.policy import load_teacher
+    model, payload = load_teacher(path)
+    return Lambda(Simulator(bank, 1, teacher_sim_config(payload)), TorchTeacher(model),
+                  horizon_steps)

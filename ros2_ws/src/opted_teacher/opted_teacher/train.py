@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
@@ -18,6 +17,7 @@ import torch
 
 from opted_sim.bank import BankConfig, pack_scenes
 from opted_sim.rewards import DenseRouteReward, SparseGoalReward
+from opted_sim.run_folder import pin_settings, save_figure
 from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig, Simulator
 from opted_teacher.policy import TeacherConfig, load_teacher, save_teacher
@@ -71,28 +71,16 @@ def plot_curve(log_path: Path, png: Path):
         ax.set_xlabel('environment steps')
         ax.set_title(key)
     fig.tight_layout()
-    tmp = png.with_suffix('.tmp.png')
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    tmp.replace(png)
+    save_figure(fig, png)
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     torch.set_num_threads(args.threads)
     run = args.run_dir
-    run.mkdir(parents=True, exist_ok=True)
     settings = {k: getattr(args, k) for k in SETTINGS}
-    settings_path = run / 'args.json'
-    if settings_path.exists():
-        before = json.loads(settings_path.read_text())
-        for key, value in settings.items():
-            if before.get(key) != value:
-                print(f"train-teacher: {run} was started with {key}={before.get(key)!r}, not "
-                      f"{value!r}; use another --run-dir", file=sys.stderr)
-                return 2
-    else:
-        settings_path.write_text(json.dumps(settings, indent=1))
+    if not pin_settings(run, settings, 'train-teacher'):
+        return 2
 
     scenes = load_scene_set(args.scenes, progress=True)
     # Cell lists only as long as the observation needs: memory scales with them.

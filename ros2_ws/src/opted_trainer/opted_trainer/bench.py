@@ -14,7 +14,8 @@ from opted_sim.render.rasterizer import Rasterizer
 from opted_sim.scenes.sources import load_scene_set
 from opted_student.driver import CameraStudentDriver
 from opted_student.models import build_student, load_student, ltf_config
-from opted_trainer.finetune import DEFAULT_STUDENT, DEFAULT_TEACHER, make_labeller
+from opted_teacher.lambda_labeller import lambda_from_checkpoint
+from opted_trainer.finetune import DEFAULT_STUDENT, DEFAULT_TEACHER
 from opted_trainer.opted import OptedConfig, OptedTrainer
 
 
@@ -39,7 +40,7 @@ def iteration(argv=None) -> int:
     print(f'student: {source}; teacher: {args.teacher}; {len(scenes)} scenes of {args.scenes}')
     config = OptedConfig(scenes_per_iteration=len(scenes))
     trainer = OptedTrainer(model, CameraStudentDriver(model, Rasterizer(scenes)),
-                           make_labeller(args.teacher, bank, config.label_horizon_steps), bank,
+                           lambda_from_checkpoint(args.teacher, bank, config.label_horizon_steps), bank,
                            config)
     started = time.perf_counter()
     stats = trainer.train_iteration()

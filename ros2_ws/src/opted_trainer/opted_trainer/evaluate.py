@@ -20,16 +20,14 @@ from opted_sim.simulator import SimConfig
 
 
 def policy_from_args(args):
-    from opted_teacher.lambda_labeller import LogReplayTeacher, TorchTeacher
+    from opted_teacher.lambda_labeller import LogReplayTeacher, TorchTeacher, teacher_sim_config
     if args.policy == 'log':
         return LogReplayTeacher(), SimConfig()
     from opted_teacher.policy import load_teacher
     if not args.checkpoint:
         raise SystemExit('evaluate: --policy teacher needs --checkpoint')
     model, payload = load_teacher(args.checkpoint)
-    sim = payload.get('sim_config', {})
-    return TorchTeacher(model), SimConfig(max_agents=int(sim.get('max_agents', 63)),
-                                          max_roads=int(sim.get('max_roads', 200)))
+    return TorchTeacher(model), teacher_sim_config(payload)
 
 
 def student_policy(args, scenes):

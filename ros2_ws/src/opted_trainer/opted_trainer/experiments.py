@@ -25,6 +25,7 @@ from opted_sim import metrics
 from opted_sim.atomic import write_text_atomic
 from opted_sim.bank import pack_scenes
 from opted_sim.paths import repo_root
+from opted_sim.run_folder import save_figure
 
 REPO = repo_root()
 STUDENTS = {'ltf': REPO / 'checkpoints' / 'student-ltf' / 'student.pt',
@@ -189,7 +190,8 @@ def sample_efficiency(argv=None) -> int:
     from opted_sim.bank import BankConfig
     from opted_sim.rewards import DenseRouteReward
     from opted_sim.scenes.sources import load_scene_set
-    from opted_sim.simulator import SimConfig, Simulator
+    from opted_sim.simulator import Simulator
+    from opted_teacher.lambda_labeller import teacher_sim_config
     from opted_teacher.policy import load_teacher
     from opted_teacher.ppo import PPOConfig, PPOTrainer
     from opted_trainer.opted import OptedConfig
@@ -197,10 +199,8 @@ def sample_efficiency(argv=None) -> int:
     torch.set_num_threads(1)
     started = time.perf_counter()
     student, payload = load_teacher(args.student)
-    teacher, tpayload = load_teacher(args.teacher)
-    sim_cfg = payload.get('sim_config', {})
-    sim_config = SimConfig(max_agents=int(sim_cfg.get('max_agents', 32)),
-                           max_roads=int(sim_cfg.get('max_roads', 64)))
+    teacher, _ = load_teacher(args.teacher)
+    sim_config = teacher_sim_config(payload, max_agents=32, max_roads=64)
     cells = BankConfig(cell_segments=max(sim_config.max_roads, 16))
     bank = pack_scenes(load_scene_set(args.scenes, progress=True), cells)
     eval_bank = pack_scenes(load_scene_set(args.eval_scenes), cells)
@@ -276,11 +276,7 @@ def _plot_curves(png: Path, curves: dict, teacher: float, bar: float):
     ax.set_ylabel('scene score (%)')
     ax.legend(fontsize=8)
     fig.tight_layout()
-    png.parent.mkdir(exist_ok=True)
-    tmp = png.with_suffix('.tmp.png')
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    tmp.replace(png)
+    save_figure(fig, png)
 
 
 def _write_table(out: str, title: str, argv, name: str, rows: dict, started: float, notes: str,
@@ -312,16 +308,14 @@ def teacher_experiment(argv=None) -> int:
     from opted_sim.closed_loop import drive, evaluate
     from opted_sim.control.mpc import MPCConfig
     from opted_sim.scenes.sources import load_scene_set
-    from opted_sim.simulator import SimConfig, Simulator
-    from opted_teacher.lambda_labeller import Lambda, TorchTeacher
+    from opted_sim.simulator import Simulator
+    from opted_teacher.lambda_labeller import Lambda, TorchTeacher, teacher_sim_config
     from opted_teacher.plan_following import PlanFollowingTeacher
     from opted_teacher.policy import load_teacher
     torch.set_num_threads(1)
     started = time.perf_counter()
     model, payload = load_teacher(args.teacher)
-    sim = payload.get('sim_config', {})
-    config = SimConfig(max_agents=int(sim.get('max_agents', 63)),
-                       max_roads=int(sim.get('max_roads', 200)))
+    config = teacher_sim_config(payload)
     rows = {}
     for spec in args.scenes.split(','):
         bank = pack_scenes(load_scene_set(spec))

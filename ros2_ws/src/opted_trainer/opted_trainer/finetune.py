@@ -23,10 +23,11 @@ from opted_sim.control.mpc import MPCConfig
 from opted_sim.metrics import write_json
 from opted_sim.paths import repo_root
 from opted_sim.render.rasterizer import Rasterizer
+from opted_sim.run_folder import pin_settings, save_figure
 from opted_sim.scenes.sources import load_scene_set
-from opted_sim.simulator import SimConfig, Simulator
 from opted_student.driver import CameraStudentDriver
 from opted_student.models import load_student, save_student
+from opted_teacher.lambda_labeller import lambda_from_checkpoint
 from opted_trainer.opted import OptedConfig, OptedTrainer
 
 REPO = repo_root()
@@ -58,16 +59,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def make_labeller(teacher_path: Path, bank, horizon_steps: int):
-    from opted_teacher.lambda_labeller import Lambda, TorchTeacher
-    from opted_teacher.policy import load_teacher
-    teacher, payload = load_teacher(teacher_path)
-    sim = payload.get('sim_config', {})
-    config = SimConfig(max_agents=int(sim.get('max_agents', 63)),
-                       max_roads=int(sim.get('max_roads', 200)))
-    return Lambda(Simulator(bank, 1, config), TorchTeacher(teacher), horizon_steps)
-
-
 def score(model, renderer, scenes_spec: str, mpc: MPCConfig) -> dict:
     bank = pack_scenes(load_scene_set(scenes_spec))
     return evaluate(drive(bank, CameraStudentDriver(model, renderer, mpc)))
@@ -90,10 +81,7 @@ def plot_curve(log: Path, png: Path):
     ax.set_ylabel('decoder loss on the buffer')
     ax.legend(fontsize=7)
     fig.tight_layout()
-    tmp = png.with_suffix('.tmp.png')
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    tmp.replace(png)
+    save_figure(fig, png)
 
 
 def main(argv=None) -> int:
@@ -101,26 +89,17 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     config = OptedConfig(**{k: getattr(args, k) for k in CONFIG_FLAGS})
     run = args.run_dir
-    run.mkdir(parents=True, exist_ok=True)
     settings = {'student': str(args.student), 'teacher': str(args.teacher), 'scenes': args.scenes,
                 'friction_circle': args.friction_circle, **dataclasses.asdict(config)}
-    settings_path = run / 'args.json'
-    if settings_path.exists():
-        before = json.loads(settings_path.read_text())
-        for key, value in settings.items():
-            if before.get(key) != value:
-                print(f'finetune: {run} was started with {key}={before.get(key)!r}, not '
-                      f'{value!r}; use another --run-dir', file=sys.stderr)
-                return 2
-    else:
-        settings_path.write_text(json.dumps(settings, indent=1))
+    if not pin_settings(run, settings, 'finetune'):
+        return 2
 
     model, payload = load_student(args.student)
     scenes = load_scene_set(args.scenes)
     eval_scenes = load_scene_set(args.eval_scenes) if args.eval_scenes else []
     renderer = Rasterizer(scenes + eval_scenes)
     bank = pack_scenes(scenes, BankConfig())
-    labeller = make_labeller(args.teacher, bank, config.label_horizon_steps) \
+    labeller = lambda_from_checkpoint(args.teacher, bank, config.label_horizon_steps) \
         if config.method == 'opted' else None
     mpc = MPCConfig(friction_circle=args.friction_circle)
     trainer = OptedTrainer(model, CameraStudentDriver(model, renderer, mpc), labeller, bank,

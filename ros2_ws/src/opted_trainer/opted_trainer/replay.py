@@ -151,15 +151,9 @@ def relabel_states(recording: Recording, bank, checkpoint: str | Path) -> dict:
     """Label every recorded state that has a plan with the teacher (Lambda, K = 40, the graph's
     label service setup) at the plan's waypoint times; mean distance plan vs label (m) over the
     states whose whole label lies inside the log (the last 4 s of a log get none)."""
-    from opted_sim.simulator import Simulator
     from opted_teacher.labeller import StudentStates
-    from opted_teacher.lambda_labeller import Lambda, TeacherLabeller, TorchTeacher
-    from opted_teacher.policy import load_teacher
-    model, payload = load_teacher(checkpoint)
-    sim_cfg = payload.get('sim_config', {})
-    config = SimConfig(max_agents=int(sim_cfg.get('max_agents', 63)),
-                       max_roads=int(sim_cfg.get('max_roads', 200)))
-    labeller = TeacherLabeller(Lambda(Simulator(bank, 1, config), TorchTeacher(model), 40))
+    from opted_teacher.lambda_labeller import TeacherLabeller, lambda_from_checkpoint
+    labeller = TeacherLabeller(lambda_from_checkpoint(checkpoint, bank, 40))
     last = int(bank.num_steps[0]) - 1
     steps = [s for s in range(recording.steps) if s in recording.plans and s < last
              and recording.plan_times[s].max() <= labeller.max_horizon_s + 1e-9]

@@ -22,9 +22,8 @@ from opted_sim.bank import pack_scenes
 from opted_sim.ros.log_replay_source import LogReplaySource
 from opted_sim.scenes.sources import REPO, WOMD_DIR
 from opted_sim.scenes.womd import load_womd_file
-from opted_sim.simulator import SimConfig, Simulator
-from opted_teacher.lambda_labeller import Lambda, TeacherLabeller, TorchTeacher
-from opted_teacher.policy import load_teacher
+from opted_sim.simulator import Simulator
+from opted_teacher.lambda_labeller import TeacherLabeller, lambda_from_checkpoint
 from opted_teacher.ros.label_server import LabelServer
 
 STUDENT_TIMES_S = [0.5 * (k + 1) for k in range(8)]
@@ -60,13 +59,11 @@ def main(argv=None) -> int:
     parser.add_argument('--teacher', type=Path, default=DEFAULT_TEACHER, help='teacher.pt')
     parser.add_argument('--steps', type=int, default=40, help='states to label (10 Hz)')
     args = parser.parse_args(argv)
-    model, payload = load_teacher(args.teacher)
-    sim_cfg = payload.get('sim_config', {})
     scenes = load_womd_file(WOMD_DIR / args.scene)
     bank = pack_scenes(scenes)
-    config = SimConfig(max_agents=int(sim_cfg.get('max_agents', 63)),
-                       max_roads=int(sim_cfg.get('max_roads', 200)))
-    labeller = TeacherLabeller(Lambda(Simulator(bank, 1, config), TorchTeacher(model), 40))
+    teacher = lambda_from_checkpoint(args.teacher, bank, 40)
+    config = teacher.base.config             # the source observes as the teacher was trained
+    labeller = TeacherLabeller(teacher)
     last = int(bank.num_steps[0]) - 41            # 4 s of log must remain after each state
     steps = min(args.steps, last + 1)
     rclpy.init()

@@ -191,14 +191,8 @@ class DrivingGraph:
     @staticmethod
     def teacher_labeller(teacher: str | Path, bank):
         """Lambda with a teacher checkpoint over `bank`, as the Labeller of the label service."""
-        from opted_sim.simulator import SimConfig, Simulator
-        from opted_teacher.lambda_labeller import Lambda, TeacherLabeller, TorchTeacher
-        from opted_teacher.policy import load_teacher
-        model, payload = load_teacher(teacher)
-        sim_cfg = payload.get('sim_config', {})
-        config = SimConfig(max_agents=int(sim_cfg.get('max_agents', 63)),
-                           max_roads=int(sim_cfg.get('max_roads', 200)))
-        return TeacherLabeller(Lambda(Simulator(bank, 1, config), TorchTeacher(model), 40))
+        from opted_teacher.lambda_labeller import TeacherLabeller, lambda_from_checkpoint
+        return TeacherLabeller(lambda_from_checkpoint(teacher, bank, 40))
 
     def _label_server(self, teacher, context, scenes):
         """The teacher's label service over every scene the graph may drive."""
