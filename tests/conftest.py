@@ -3,6 +3,8 @@ import random
 
 import pytest
 
+from helpers import small_student
+
 
 def pytest_configure(config):
     # Keep this run's DDS traffic away from other runs and other machines: a random domain,
@@ -19,3 +21,12 @@ def ros_context():
     rclpy.init(context=context)
     yield context
     context.try_shutdown()
+
+
+@pytest.fixture
+def checkpoint(tmp_path):
+    """A small untrained student saved as a checkpoint file (`helpers.small_student`)."""
+    from opted_student.models import save_student
+    path = tmp_path / 'student.pt'
+    save_student(path, small_student())
+    return path

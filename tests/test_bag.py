@@ -7,7 +7,6 @@ import json
 import os
 import shutil
 import signal
-import subprocess
 import sys
 import time
 import warnings
@@ -16,7 +15,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-import torch
+
+from helpers import interrupt_graph_while_driving, small_student, torch_threads
 
 pytestmark = pytest.mark.ros
 
@@ -26,27 +26,17 @@ STEPS = 20                           # the graph stops after step 20: 21 states
 TEACHER = Path(__file__).resolve().parents[1] / 'checkpoints' / 'teacher-attention' / 'teacher.pt'
 
 
-def _small_student(seed=0):
-    from opted_sim.render.camera import CameraSpec
-    from opted_student.models import build_student, ltf_config
-    torch.manual_seed(seed)
-    return build_student(ltf_config(width=16, latent=32, hidden=64,
-                                    camera=CameraSpec(width_px=64, height_px=32)))
-
-
 @pytest.fixture(scope='module')
 def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+    with torch_threads(1):
+        yield
 
 
 @pytest.fixture(scope='module')
 def checkpoint(tmp_path_factory):
     from opted_student.models import save_student
     path = tmp_path_factory.mktemp('student') / 'student.pt'
-    save_student(path, _small_student())
+    save_student(path, small_student())
     return path
 
 
@@ -291,23 +281,10 @@ def test_sigterm_to_the_graph_leaves_a_readable_bag(checkpoint, tmp_path):
     from mcap.reader import make_reader
     bag = tmp_path / 'killed'
     log = tmp_path / 'graph.log'
-    with open(log, 'wb') as out:
-        proc = subprocess.Popen([sys.executable, '-m', 'opted_trainer.cli', 'graph',
-                                 '--checkpoint', str(checkpoint), '--scene-index',
-                                 str(SCENE_INDEX), '--bag', str(bag)], env=dict(os.environ),
-                                stdout=out, stderr=subprocess.STDOUT)
-    try:
-        deadline = time.monotonic() + 120.0
-        while 'episode started' not in log.read_text() and time.monotonic() < deadline \
-                and proc.poll() is None:
-            time.sleep(0.05)
-        time.sleep(0.2)                           # into the drive (it takes ~1 s)
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=60) == 0, log.read_text()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    code = interrupt_graph_while_driving(['--checkpoint', str(checkpoint), '--scene-index',
+                                          str(SCENE_INDEX), '--bag', str(bag)], log,
+                                         signal.SIGTERM)
+    assert code == 0, log.read_text()
     text = log.read_text()
     assert 'Traceback' not in text, text
     assert 'bag closed' in text and 'driven over ROS' in text, text

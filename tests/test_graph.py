@@ -2,12 +2,14 @@
 drive exactly as the in-process reference (closed_loop.drive with CameraStudentDriver), the
 simulator steps only on the command of its current state, the controller refuses bad plans
 with a safe command, and the student reloads its decoder from a topic."""
+import functools
 import math
-import time
 
 import numpy as np
 import pytest
 import torch
+
+from helpers import interrupt_graph_while_driving, small_student, spin_until, torch_threads
 
 pytestmark = pytest.mark.ros
 
@@ -20,33 +22,11 @@ TOLERANCE_M = 1e-6
 
 @pytest.fixture(autouse=True)
 def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+    with torch_threads(1):
+        yield
 
 
-def _small_student(seed=0):
-    from opted_sim.render.camera import CameraSpec
-    from opted_student.models import build_student, ltf_config
-    torch.manual_seed(seed)
-    return build_student(ltf_config(width=16, latent=32, hidden=64,
-                                    camera=CameraSpec(width_px=64, height_px=32)))
-
-
-@pytest.fixture
-def checkpoint(tmp_path):
-    from opted_student.models import save_student
-    path = tmp_path / 'student.pt'
-    save_student(path, _small_student())
-    return path
-
-
-def _spin_until(executor, predicate, timeout_s=20.0):
-    deadline = time.monotonic() + timeout_s
-    while not predicate() and time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=0.02)
-    return predicate()
+_spin_until = functools.partial(spin_until, timeout_s=20.0)
 
 
 def _stamp(step):
@@ -260,7 +240,7 @@ def test_student_node_plans_like_the_model_and_reloads_its_decoder(ros_context, 
     from opted_student.observation import CameraObservation
     from opted_student.ros.student_node import StudentNode
 
-    other = _small_student(seed=1)
+    other = small_student(seed=1)
     save_student(tmp_path / 'other.pt', other)
     student = StudentNode(context=ros_context, parameter_overrides=[
         Parameter('checkpoint', value=str(checkpoint))])
@@ -306,7 +286,7 @@ def test_student_node_plans_like_the_model_and_reloads_its_decoder(ros_context, 
         assert _spin_until(executor, lambda: plans)
         assert plans[0].header.frame_id == 'base_link'
         assert [w.t for w in plans[0].waypoints] == pytest.approx(0.5 * np.arange(1, 9))
-        np.testing.assert_array_equal(xy(plans[0]), expected(_small_student()).numpy())
+        np.testing.assert_array_equal(xy(plans[0]), expected(small_student()).numpy())
 
         # An image of the wrong size never reaches the model.
         observe(1, shape=(16, 64))
@@ -321,7 +301,7 @@ def test_student_node_plans_like_the_model_and_reloads_its_decoder(ros_context, 
         observe(2)
         assert _spin_until(executor, lambda: len(plans) == 2)
         # The backbone stayed, the decoder is the other student's.
-        mixed = _small_student()
+        mixed = small_student()
         mixed.decoder.load_state_dict(other.decoder.state_dict())
         np.testing.assert_allclose(xy(plans[1]), expected(mixed).numpy(), atol=1e-6)
         assert np.abs(xy(plans[1]) - xy(plans[0])).max() > 1e-3
@@ -333,28 +313,11 @@ def test_student_node_plans_like_the_model_and_reloads_its_decoder(ros_context, 
 
 def test_graph_command_runs_and_stops_cleanly_on_ctrl_c(checkpoint, tmp_path):
     """`opted graph` as a user runs it; Ctrl-C while it drives scores the part driven, exit 0."""
-    import os
     import signal
-    import subprocess
-    import sys
     log = tmp_path / 'graph.log'
-    with open(log, 'wb') as out:
-        proc = subprocess.Popen([sys.executable, '-m', 'opted_trainer.cli', 'graph',
-                                 '--checkpoint', str(checkpoint), '--scene-index',
-                                 str(SCENE_INDEX)], env=dict(os.environ), stdout=out,
-                                stderr=subprocess.STDOUT)
-    try:
-        deadline = time.monotonic() + 120.0
-        while 'episode started' not in log.read_text() and time.monotonic() < deadline \
-                and proc.poll() is None:
-            time.sleep(0.05)
-        time.sleep(0.2)                           # into the drive (it takes ~1 s)
-        proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=60) == 0, log.read_text()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    code = interrupt_graph_while_driving(['--checkpoint', str(checkpoint), '--scene-index',
+                                          str(SCENE_INDEX)], log, signal.SIGINT)
+    assert code == 0, log.read_text()
     text = log.read_text()
     # Interrupted, or done before the signal came: either way a report and no traceback.
     assert 'Traceback' not in text, text

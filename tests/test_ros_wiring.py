@@ -4,10 +4,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+
+from helpers import spin_until
 
 pytestmark = pytest.mark.ros
 
@@ -15,16 +16,9 @@ ROOT = Path(__file__).resolve().parents[1]
 TIMES = [0.5 * (k + 1) for k in range(8)]
 
 
-def _spin_until(executor, predicate, timeout_s=10.0):
-    deadline = time.monotonic() + timeout_s
-    while not predicate() and time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=0.02)
-    return predicate()
-
-
 def _call(executor, client, request):
     future = client.call_async(request)
-    assert _spin_until(executor, future.done)
+    assert spin_until(executor, future.done)
     return future.result()
 
 
@@ -61,9 +55,9 @@ def test_scene_state_and_label_service_in_process(ros_context):
     assert client.wait_for_service(timeout_sec=10.0)
 
     state = _scene_state()
-    assert _spin_until(executor, lambda: publisher.get_subscription_count() > 0)
+    assert spin_until(executor, lambda: publisher.get_subscription_count() > 0)
     publisher.publish(state)
-    assert _spin_until(executor, lambda: received)
+    assert spin_until(executor, lambda: received)
     got = received[0]
     assert (got.scene_id, got.step, got.header.frame_id) == ('wiring#0', 11, 'map')
     assert (got.ego.x, got.ego.yaw, got.ego.speed) == (3.0, 0.25, 12.0)
@@ -114,13 +108,13 @@ def test_label_server_entry_point_answers_across_processes(ros_context, tmp_path
         executor.add_node(node)
         future = client.call_async(LabelState.Request(state=_scene_state(5.0, -1.0),
                                                       waypoint_times=[1.0, 2.0, 3.0]))
-        assert _spin_until(executor, future.done, 20.0)
+        assert spin_until(executor, future.done, 20.0)
         answer = future.result()
         assert answer.status == LabelState.Response.STATUS_OK, answer.message
         assert [w.x for w in answer.plan.waypoints] == pytest.approx([4.5, 8.0, 10.5])
         # The ROS parameter reached the core: 4 s exceeds the 3 s horizon set on the command line.
         future = client.call_async(LabelState.Request(state=_scene_state(), waypoint_times=[4.0]))
-        assert _spin_until(executor, future.done, 20.0)
+        assert spin_until(executor, future.done, 20.0)
         assert future.result().status == LabelState.Response.STATUS_INVALID_REQUEST
         executor.shutdown()
         node.destroy_node()
@@ -164,9 +158,9 @@ def test_lambda_label_service_on_a_log_replay_source(ros_context):
     for node in (source, server, peer):
         executor.add_node(node)
     assert client.wait_for_service(timeout_sec=10.0)
-    assert _spin_until(executor, lambda: source.state_pub.get_subscription_count() > 0)
+    assert spin_until(executor, lambda: source.state_pub.get_subscription_count() > 0)
     source.publish_step(20)
-    assert _spin_until(executor, lambda: states)
+    assert spin_until(executor, lambda: states)
     msg = states[0]
     assert msg.scene_id == 'hand#0' and msg.step == 20 and len(msg.agents) == 1
     assert msg.agents[0].valid and msg.agents[0].y == pytest.approx(3.5)

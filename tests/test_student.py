@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from hand_scenes import scene_with
+from helpers import torch_threads
 
 from opted_sim.bank import pack_scenes
 from opted_sim.render.camera import CameraSpec
@@ -31,10 +32,8 @@ AWAY = (-1000.0, 0.0, 0.0, 4.5, 1.9)
 
 @pytest.fixture(autouse=True)
 def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+    with torch_threads(1):
+        yield
 
 
 def observation(batch, frames, camera=CAMERA, seed=0, speed=None):

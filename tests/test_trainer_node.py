@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from hand_scenes import scene_with
+from helpers import small_student, torch_threads
 
 pytestmark = pytest.mark.ros
 
@@ -24,10 +25,8 @@ CONFIG = dict(scenes_per_iteration=1, updates_per_iteration=60, batch=64, lr=3e-
 
 @pytest.fixture(autouse=True)
 def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+    with torch_threads(1):
+        yield
 
 
 def _scenes():
@@ -35,22 +34,6 @@ def _scenes():
                                            steps=STEPS), scene_id='trainer#a'),
             dataclasses.replace(scene_with([], ego_speed=5.0, steps=STEPS),
                                 scene_id='trainer#b')]
-
-
-def _small_student(seed=0):
-    from opted_sim.render.camera import CameraSpec
-    from opted_student.models import build_student, ltf_config
-    torch.manual_seed(seed)
-    return build_student(ltf_config(width=16, latent=32, hidden=64,
-                                    camera=CameraSpec(width_px=64, height_px=32)))
-
-
-@pytest.fixture
-def checkpoint(tmp_path):
-    from opted_student.models import save_student
-    path = tmp_path / 'student.pt'
-    save_student(path, _small_student())
-    return path
 
 
 def _labeller(scenes):
@@ -141,7 +124,7 @@ def test_opted_through_the_graph_pairs_every_state_learns_and_the_student_reload
     # update; recomputed here for the last one against the untrained decoder).
     h = trainer.history[0]
     assert h['iteration'] == 1 and h['buffer_loss_after'] < 0.5 * h['buffer_loss_before'], h
-    untrained = _small_student()
+    untrained = small_student()
     assert buffer_loss(trainer.model, trainer.buffer, trainer.config) < \
         0.5 * buffer_loss(untrained, trainer.buffer, trainer.config)
 

@@ -1,0 +1,55 @@
+"""Helpers the ROS and student tests share: a tiny student, spinning until a condition holds,
+one torch thread, and an `opted graph` process interrupted while it drives."""
+import contextlib
+import os
+import subprocess
+import sys
+import time
+
+import torch
+
+
+def small_student(seed=0):
+    """An untrained LTF-like student small enough for tests (64x32 camera, narrow layers)."""
+    from opted_sim.render.camera import CameraSpec
+    from opted_student.models import build_student, ltf_config
+    torch.manual_seed(seed)
+    return build_student(ltf_config(width=16, latent=32, hidden=64,
+                                    camera=CameraSpec(width_px=64, height_px=32)))
+
+
+def spin_until(executor, predicate, timeout_s=10.0):
+    deadline = time.monotonic() + timeout_s
+    while not predicate() and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.02)
+    return predicate()
+
+
+@contextlib.contextmanager
+def torch_threads(count):
+    threads = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def interrupt_graph_while_driving(args, log, signal_number):
+    """Run `opted graph <args>` with its output in `log`, send `signal_number` once its episode
+    has started, and return the exit code (the process is killed if it does not stop in 60 s)."""
+    with open(log, 'wb') as out:
+        proc = subprocess.Popen([sys.executable, '-m', 'opted_trainer.cli', 'graph', *args],
+                                env=dict(os.environ), stdout=out, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 120.0
+        while 'episode started' not in log.read_text() and time.monotonic() < deadline \
+                and proc.poll() is None:
+            time.sleep(0.05)
+        time.sleep(0.2)                           # into the drive (it takes ~1 s)
+        proc.send_signal(signal_number)
+        return proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
