@@ -353,6 +353,33 @@ def label_summary(recording: Recording, answers: dict) -> str:
     return text
 
 
+def run_interruptibly(build: Callable[[], 'DrivingGraph'], body: Callable[['DrivingGraph'], None]
+                      ) -> tuple['DrivingGraph | None', bool]:
+    """rclpy up, build the graph, run body(graph), then close the graph and shut rclpy down.
+
+    Ctrl-C and SIGTERM interrupt the run where it is (rclpy's own handlers would shut the context
+    down under the executor, which then fails on its next call instead of stopping), but never
+    inside a bag write: the bag is closed with its summary either way. Returns (graph, whether
+    interrupted); graph is None, having said so, when interrupted while it was being built.
+    """
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    previous = INTERRUPTS.install()
+    graph, interrupted = None, False
+    try:
+        graph = build()
+        body(graph)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        if graph is not None:
+            graph.close()
+        INTERRUPTS.restore(previous)
+        rclpy.try_shutdown()
+    if graph is None:
+        print('interrupted while the graph was being built')
+    return graph, interrupted
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog='opted graph', description=__doc__.splitlines()[0])
     parser.add_argument('--checkpoint', type=Path, default=DEFAULT_CHECKPOINT,
@@ -406,25 +433,11 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     if args.train is not None:
         return train_main(args, bag_topics)
-    # Ctrl-C and SIGTERM interrupt the run where it is (rclpy's own handlers would shut the
-    # context down under the executor, which then fails on its next call instead of stopping),
-    # but never inside a bag write: the bag is closed with its summary either way.
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    previous = INTERRUPTS.install()
-    graph, interrupted = None, False
-    try:
-        graph = DrivingGraph(args.checkpoint, args.scenes, args.scene_index, args.teacher,
-                             bag=args.bag, bag_topics=bag_topics)
-        graph.run(args.steps)
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        if graph is not None:
-            graph.close()
-        INTERRUPTS.restore(previous)
-        rclpy.try_shutdown()
+    graph, interrupted = run_interruptibly(
+        lambda: DrivingGraph(args.checkpoint, args.scenes, args.scene_index, args.teacher,
+                             bag=args.bag, bag_topics=bag_topics),
+        lambda graph: graph.run(args.steps))
     if graph is None:
-        print('interrupted while the graph was being built')
         return 0
     recording = graph.recorder.recording
     if recording.steps == 0:
@@ -482,16 +495,17 @@ def train_main(args, bag_topics) -> int:
     (run / 'args.json').write_text(json.dumps(settings, indent=1))
     if bag_topics is not None:
         bag_topics = list(dict.fromkeys(bag_topics + list(TRAINER_TOPICS)))
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    previous = INTERRUPTS.install()
-    graph, interrupted, results = None, False, {}
+    results: dict = {}
     walls: list[float] = []
     started = time.perf_counter()
-    try:
-        graph = DrivingGraph(args.checkpoint, train_scenes + eval_scenes, int(schedule[0]),
-                             teacher, bag=args.bag, bag_topics=bag_topics, trainer=config,
-                             run_dir=run, trainer_parameters=[
-                                 Parameter('label_timeout_s', value=args.label_timeout)])
+
+    def build():
+        return DrivingGraph(args.checkpoint, train_scenes + eval_scenes, int(schedule[0]),
+                            teacher, bag=args.bag, bag_topics=bag_topics, trainer=config,
+                            run_dir=run, trainer_parameters=[
+                                Parameter('label_timeout_s', value=args.label_timeout)])
+
+    def train(graph):
         if graph.bag is not None:
             graph.bag.set_custom_data('opted.train', json.dumps(settings))
         if eval_indices:
@@ -513,15 +527,9 @@ def train_main(args, bag_topics) -> int:
             results['after'] = graph.evaluate_scenes(eval_indices, args.steps)
             results['episodes'] = episodes
             metrics.write_json(run / 'eval.json', results)
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        if graph is not None:
-            graph.close()
-        INTERRUPTS.restore(previous)
-        rclpy.try_shutdown()
+
+    graph, interrupted = run_interruptibly(build, train)
     if graph is None:
-        print('interrupted while the graph was being built')
         return 0
     trainer = graph.trainer
     states = sum(h['states'] for h in trainer.history if h['mode'] == 'train')
