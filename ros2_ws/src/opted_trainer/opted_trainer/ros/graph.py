@@ -240,10 +240,17 @@ class DrivingGraph:
             return False
         return self.labels is None or self.labels.client.service_is_ready()
 
+    def _spin_once(self, timeout_s: float) -> None:
+        """One executor turn with Ctrl-C / SIGTERM held until it returns: a KeyboardInterrupt
+        raised inside rclpy's C++ take of a message reaches Python as a RuntimeError (measured:
+        1 run in 5 of the graph Ctrl-C test), so the interrupt is raised between turns."""
+        with INTERRUPTS.critical():
+            self.executor.spin_once(timeout_sec=timeout_s)
+
     def _spin_until(self, predicate, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
         while not predicate() and time.monotonic() < deadline:
-            self.executor.spin_once(timeout_sec=0.05)
+            self._spin_once(0.05)
         return predicate()
 
     def run(self, max_steps: int | None = None, stall_s: float = 60.0,
@@ -262,7 +269,7 @@ class DrivingGraph:
         recording = self.recorder.recording
         last, progress = -1, time.monotonic()
         while not recording.done and (max_steps is None or recording.steps <= max_steps):
-            self.executor.spin_once(timeout_sec=0.05)
+            self._spin_once(0.05)
             if watch is not None:
                 watch(recording)
             if recording.steps != last:
@@ -330,7 +337,7 @@ class DrivingGraph:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline and \
                 time.monotonic() - self.bag.last_message_at < quiet_s:
-            self.executor.spin_once(timeout_sec=0.02)
+            self._spin_once(0.02)
 
     def close(self):
         # A signal now is not cut into the bag's close (and does not interrupt the shutdown).
