@@ -69,14 +69,10 @@ class Evaluator:
     def __call__(self, model) -> float:
         was = model.training
         model.eval()
-        preds = [model(self._slice(lo)).numpy() for lo in range(0, self.obs.batch, 128)]
+        preds = [model(self.obs.take(slice(lo, lo + 128))).numpy()
+                 for lo in range(0, self.obs.batch, 128)]
         model.train(was)
         return ade(np.concatenate(preds), self.target, self.times)
-
-    def _slice(self, lo):
-        from opted_student.observation import CameraObservation
-        o, hi = self.obs, lo + 128
-        return CameraObservation(o.frames[lo:hi], o.speed[lo:hi], o.accel[lo:hi], o.command[lo:hi])
 
 
 def plot_curve(log_path: Path, png: Path):

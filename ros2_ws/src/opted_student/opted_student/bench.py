@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from opted_sim.paths import repo_root
+from opted_student.models import measurements_to_tensors
 
 DEFAULTS = {'ltf': 'checkpoints/student-ltf/student.pt',
             'vavam': 'checkpoints/student-vavam/student.pt'}
@@ -38,6 +39,14 @@ def _median_ms(fn, runs: int, warmup: int) -> tuple[float, float]:
         fn()
         times.append((time.perf_counter() - start) * 1e3)
     return statistics.median(times), float(np.percentile(times, 90))
+
+
+def planning_latency_ms(model, obs, runs: int, warmup: int) -> tuple[float, float]:
+    """(median, 90th percentile) ms of one planning step, encode + plan, on `obs`."""
+    def step():
+        with torch.inference_mode():
+            model.plan(model.encode(obs.frames), *measurements_to_tensors(obs))
+    return _median_ms(step, runs, warmup)
 
 
 def _student(kind: str, path: Path | None):
@@ -124,12 +133,9 @@ def main(argv=None) -> int:
                 lambda: renderer.render(bank, scene_index, np.array([t]), pose, [camera],
                                         out=out), args.runs, args.warmup)
 
-        def step():
-            with torch.inference_mode():
-                return model.plan(model.encode(obs.frames), *_measurements(obs))
-
-        waypoints = step()
-        median, p90 = _median_ms(step, args.runs, args.warmup)
+        with torch.inference_mode():
+            waypoints = model.plan(model.encode(obs.frames), *measurements_to_tensors(obs))
+        median, p90 = planning_latency_ms(model, obs, args.runs, args.warmup)
         params = sum(p.numel() for p in model.parameters())
         print(f'{kind:>5}: {median:7.2f} ms median, {p90:7.2f} ms p90 per step (encode + plan, '
               f'{config.frames} frame(s) of {size[0]}x{size[1]}, {params / 1e6:.2f} M params) '
@@ -150,11 +156,6 @@ def main(argv=None) -> int:
     result.update(threads=args.threads, runs=args.runs, scene=scene.scene_id)
     print(json.dumps(result))
     return 0
-
-
-def _measurements(obs):
-    from opted_student.models import measurements_to_tensors
-    return measurements_to_tensors(obs)
 
 
 if __name__ == '__main__':

@@ -48,6 +48,11 @@ class CameraObservation:
     def batch(self) -> int:
         return self.frames.shape[0]
 
+    def take(self, rows) -> 'CameraObservation':
+        """The observations of some rows (a slice or an index array)."""
+        return CameraObservation(self.frames[rows], self.speed[rows], self.accel[rows],
+                                 self.command[rows])
+
 
 class FrameHistory:
     """Per-row ring of the last camera frames: push one (B, C, H, W, 3) image per control step,

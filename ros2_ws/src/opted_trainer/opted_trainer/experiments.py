@@ -18,7 +18,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from opted_sim import metrics
@@ -42,17 +41,8 @@ def _commit() -> str:
 
 
 def _latency_ms(model, obs, repeats: int = 30) -> float:
-    from opted_student.models import measurements_to_tensors
-    from opted_student.observation import CameraObservation
-    one = CameraObservation(obs.frames[:1], obs.speed[:1], obs.accel[:1], obs.command[:1])
-    times = []
-    with torch.inference_mode():
-        for i in range(repeats + 3):
-            t0 = time.perf_counter()
-            model.plan(model.encode(one.frames), *measurements_to_tensors(one))
-            if i >= 3:
-                times.append(time.perf_counter() - t0)
-    return 1000.0 * float(np.median(times))
+    from opted_student.bench import planning_latency_ms
+    return planning_latency_ms(model, obs.take(slice(0, 1)), repeats, warmup=3)[0]
 
 
 def evaluate_student(model, renderer, eval_spec: str, pretrain_spec: str) -> dict:
