@@ -83,7 +83,8 @@ def recovery_targets(plan: np.ndarray, log: np.ndarray, times: np.ndarray, thres
 
 
 class RolloutBuffer:
-    """FIFO of the most recent episodes (oldest evicted first), persisted atomically."""
+    """FIFO of the most recent episodes (oldest evicted first), persisted atomically.
+    `rollouts` is read-only outside: it changes through `add` and `load_state_dict`."""
 
     FIELDS = ('latent', 'speed', 'accel', 'command', 'target', 'valid')
 
@@ -94,6 +95,7 @@ class RolloutBuffer:
         self.FIELDS = tuple(fields) if fields is not None else type(self).FIELDS
         self.rollouts: list[dict[str, torch.Tensor]] = []
         self.added = 0          # episodes ever added (ids of the kept ones: added - len .. added)
+        self._states: dict[str, torch.Tensor] | None = None    # every field over all rollouts
 
     def add(self, rollout: dict[str, torch.Tensor]):
         missing = [f for f in self.FIELDS if f not in rollout]
@@ -103,6 +105,7 @@ class RolloutBuffer:
         if any(len(rollout[f]) != n for f in self.FIELDS):
             raise ValueError('RolloutBuffer.add: fields of a rollout differ in length')
         self.rollouts.append({f: rollout[f] for f in self.FIELDS})
+        self._states = None
         self.added += 1
         if len(self.rollouts) > self.capacity:
             self.rollouts.pop(0)
@@ -116,9 +119,10 @@ class RolloutBuffer:
 
     def sample(self, batch: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
         """`batch` states drawn uniformly from all states in the buffer."""
-        cat = {f: torch.cat([r[f] for r in self.rollouts]) for f in self.FIELDS}
-        rows = torch.from_numpy(rng.integers(0, len(cat[self.FIELDS[0]]), batch))
-        return {f: v[rows] for f, v in cat.items()}
+        if self._states is None:     # joined once per change, not once per decoder step
+            self._states = {f: torch.cat([r[f] for r in self.rollouts]) for f in self.FIELDS}
+        rows = torch.from_numpy(rng.integers(0, len(self._states[self.FIELDS[0]]), batch))
+        return {f: v[rows] for f, v in self._states.items()}
 
     def state_dict(self) -> dict:
         return {'capacity': self.capacity, 'added': self.added, 'fields': list(self.FIELDS),
@@ -128,6 +132,7 @@ class RolloutBuffer:
         self.capacity, self.added = int(state['capacity']), int(state['added'])
         self.FIELDS = tuple(state.get('fields', self.FIELDS))
         self.rollouts = [dict(r) for r in state['rollouts']]
+        self._states = None
 
 
 def fill_invalid(target: np.ndarray, valid: np.ndarray) -> np.ndarray:
