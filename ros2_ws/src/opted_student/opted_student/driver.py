@@ -76,7 +76,7 @@ class CameraStudentDriver:
                 # A plan the controller refuses gets the safe command: brake, keep the wheel.
                 self.rejected += 1
                 self._warm[i] = None
-                actions[i] = (min(self.mpc_config.fallback_accel, 0.0), st.ego[i, 5])
+                actions[i] = self.mpc.safe_command(st.ego[i, 5])
                 continue
             self._warm[i] = result.next_warm_start
             self.fallbacks += int(result.status != 0)
