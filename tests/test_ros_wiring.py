@@ -183,3 +183,42 @@ def test_lambda_label_service_on_a_log_replay_source(ros_context):
     executor.shutdown()
     for node in (source, server, peer):
         node.destroy_node()
+
+
+def test_discovery_stays_on_this_host_unless_asked_and_bad_settings_are_named():
+    import rclpy
+    from opted_sim.ros import network
+    from opted_sim.ros.network import NetworkConfig
+    # Nothing exported: local host, no peers, domain 0.
+    env = {}
+    assert network.apply(NetworkConfig(), env) == {
+        'discovery': 'LOCALHOST', 'static_peers': '', 'domain_id': 0}
+    assert env == {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+    # What the user exported is respected; an explicit flag wins over it.
+    env = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'subnet', 'ROS_DOMAIN_ID': '17',
+           'ROS_STATIC_PEERS': 'robot1'}
+    assert network.resolve(NetworkConfig(), env) == {
+        'discovery': 'SUBNET', 'static_peers': 'robot1', 'domain_id': 17}
+    assert network.apply(NetworkConfig(discovery='localhost', static_peers='', domain_id=3),
+                         env)['discovery'] == 'LOCALHOST'
+    assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST' and 'ROS_STATIC_PEERS' not in env
+    for bad, match in ((dict(discovery='internet'), "discovery: 'internet'"),
+                       (dict(domain_id=150), 'domain_id: 150'),
+                       (dict(static_peers='a b'), 'static_peers')):
+        with pytest.raises(ValueError, match=match):
+            NetworkConfig(**bad)
+    for env, match in (({'ROS_DOMAIN_ID': 'seven'}, "ROS_DOMAIN_ID: 'seven'"),
+                       ({'ROS_DOMAIN_ID': '300'}, 'ROS_DOMAIN_ID: 300'),
+                       ({'ROS_AUTOMATIC_DISCOVERY_RANGE': 'WIDE'}, 'ROS_AUTOMATIC_DISCOVERY')):
+        with pytest.raises(ValueError, match=match):
+            network.resolve(NetworkConfig(), env)
+    # The domain id reaches the context.
+    context = rclpy.Context()
+    saved = dict(os.environ)
+    try:
+        settings = network.init(NetworkConfig(domain_id=42), context=context)
+        assert context.get_domain_id() == 42 and settings['domain_id'] == 42
+    finally:
+        context.try_shutdown()
+        os.environ.clear()
+        os.environ.update(saved)

@@ -281,20 +281,24 @@ def test_freeze_backbone_leaves_only_the_decoder_trainable(make):
     model = build_student(make(**SMALL))
     model.train()
     model.freeze_backbone()
-    backbone = {id(p) for p in model.backbone.parameters()}
-    assert backbone and all(not p.requires_grad for p in model.backbone.parameters())
+    perception = model.perception_parameters
+    backbone = {id(p) for p in perception}
+    assert {id(p) for p in model.backbone.parameters()} <= backbone
+    if make is vavam_config:     # the speed estimate reads the latent: frozen with the backbone
+        assert {id(p) for p in model.speed_head.parameters()} <= backbone
+    assert backbone and all(not p.requires_grad for p in perception)
     decoder = model.decoder_parameters
     assert decoder and not backbone & {id(p) for p in decoder}
     assert all(p.requires_grad for p in decoder)
-    # Every parameter is either backbone or decoder.
+    # Every parameter is either perception or decoder.
     assert len(backbone) + len(decoder) == len(list(model.parameters()))
     obs = observation(2, model.config.frames)
     target = torch.zeros(2, model.config.waypoints, 2)
     model.loss(model.encode(obs.frames), *measurements_to_tensors(obs), target).backward()
-    assert all(p.grad is None for p in model.backbone.parameters())
+    assert all(p.grad is None for p in perception)
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in decoder)
     model.freeze_backbone(False)
-    assert all(p.requires_grad for p in model.backbone.parameters())
+    assert all(p.requires_grad for p in perception)
 
 
 def test_weighted_l1_hand_computed():

@@ -132,3 +132,17 @@ def test_held_out_split_is_fixed_and_disjoint():
     assert all(womd_split('/elsewhere/' + name) == 'test' for name in test)   # by name only
     with pytest.raises(ValueError, match='split must be one of'):
         womd_files(DATA, 'validation')
+
+
+def test_a_split_subset_is_evenly_spaced_fixed_and_checked():
+    from opted_sim.scenes.sources import load_scene_set
+    every = [s.scene_id for s in load_scene_set('womd:test')]
+    four = [s.scene_id for s in load_scene_set('womd:test:4')]
+    n = len(every)
+    assert four == [every[0], every[round((n - 1) / 3)], every[round(2 * (n - 1) / 3)], every[-1]]
+    assert [s.scene_id for s in load_scene_set('womd:test:1')] == every[:1]
+    assert [s.scene_id for s in load_scene_set(f'womd:test:{n}')] == every
+    for bad, why in (('womd:test:0', 'outside 1..'), (f'womd:test:{n + 1}', 'outside 1..'),
+                     ('womd:test:few', "'few' is not an integer")):
+        with pytest.raises(ValueError, match=why):
+            load_scene_set(bad)

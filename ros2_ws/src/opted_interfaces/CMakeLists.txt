@@ -5,6 +5,7 @@ find_package(ament_cmake REQUIRED)
 find_package(rosidl_default_generators REQUIRED)
 find_package(builtin_interfaces REQUIRED)
 find_package(std_msgs REQUIRED)
+find_package(geometry_msgs REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/AgentState.msg"
@@ -18,8 +19,10 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/SteeringReport.msg"
   "msg/EpisodeStatus.msg"
   "msg/StudentSample.msg"
+  "msg/TrackedObject.msg"
+  "msg/TrackedObjects.msg"
   "srv/LabelState.srv"
-  DEPENDENCIES builtin_interfaces std_msgs
+  DEPENDENCIES builtin_interfaces std_msgs geometry_msgs
 )
 
 ament_export_dependencies(rosidl_default_runtime)

@@ -222,14 +222,6 @@ def pack_scenes(scenes: list[Scene], config: BankConfig = BankConfig()) -> Scene
     seg_feat[:, 4] = 0.5 * length
     seg_feat[:, 5] = cat(seg_type, (0,), np.int8)
     seg_feat[:, 6] = all_light
-    agent_frame = np.zeros((t_max, len(all_size), 8), np.float32)
-    agent_frame[..., 0:2] = all_xy.transpose(1, 0, 2)
-    agent_frame[..., 2] = np.cos(all_yaw).T
-    agent_frame[..., 3] = np.sin(all_yaw).T
-    agent_frame[..., 4] = np.linalg.norm(all_vel, axis=-1).T
-    agent_frame[..., 5] = all_size[:, 0]
-    agent_frame[..., 6] = all_size[:, 1]
-    agent_frame[..., 7] = all_valid.T
 
     return SceneBank(
         scene_ids=tuple(s.scene_id for s in scenes),
@@ -245,7 +237,97 @@ def pack_scenes(scenes: list[Scene], config: BankConfig = BankConfig()) -> Scene
         grid_map=cat(grid_maps, (0,), np.int64),
         cell_segments=cat(cells, (0, config.cell_segments), np.int32),
         cell_distance=cat(cell_dists, (0, config.cell_segments), np.float32), cell_m=config.cell_m,
-        seg_dir=unit.astype(np.float32), seg_feat=seg_feat, agent_frame=agent_frame)
+        seg_dir=unit.astype(np.float32), seg_feat=seg_feat,
+        agent_frame=_agent_frame(all_xy, all_yaw, all_vel, all_size, all_valid))
+
+
+@dataclass(frozen=True, eq=False)
+class AgentTracks:
+    """The other agents of B scenes, N slots each, on a bank's time axis T (a slot is invalid at
+    the steps where it has no track).
+
+    xy: (B, N, T, 2) float32 m, box centre.  yaw: (B, N, T) float32 rad.  velocity: (B, N, T, 2)
+    float32 m/s.  valid: (B, N, T) bool.  size: (B, N, 2) float32 m, length and width.
+    types: (B, N) int8 AgentType.
+    """
+
+    xy: np.ndarray
+    yaw: np.ndarray
+    velocity: np.ndarray
+    valid: np.ndarray
+    size: np.ndarray
+    types: np.ndarray
+
+
+def with_agents(bank: SceneBank, scenes: np.ndarray, tracks: AgentTracks) -> SceneBank:
+    """A bank of B scenes: row b is bank scene `scenes[b]` (roads, lights, route and ego log) with
+    row b of `tracks` instead of its logged other agents. Rows may repeat a scene; each row gets
+    its own copy of the road arrays, so the kernels need no change."""
+    scenes = np.asarray(scenes, np.int64)
+    batch, slots, steps = tracks.valid.shape
+    if len(scenes) != batch or steps != bank.agent_xy.shape[1]:
+        raise ValueError(f'with_agents: tracks of shape {tracks.valid.shape} do not fit '
+                         f'{len(scenes)} scenes of {bank.agent_xy.shape[1]} steps')
+    seg, seg_offset = _take_ranges(bank.seg_offset, scenes)
+    seg_shift = seg_offset[:-1] - bank.seg_offset[scenes]
+    # Each grid entry >= 0 owns one row of cell_segments, in scene order: that is the cells' CSR.
+    owned = np.r_[0, np.cumsum(bank.grid_map >= 0)]
+    cell_offset = owned[bank.grid_map_offset]
+    cells, new_cell_offset = _take_ranges(cell_offset, scenes)
+    cell_rows = np.diff(new_cell_offset)
+    cell_segments = bank.cell_segments[cells]
+    cell_segments = np.where(cell_segments >= 0,
+                             cell_segments + np.repeat(seg_shift, cell_rows)[:, None], -1)
+    grid, grid_map_offset = _take_ranges(bank.grid_map_offset, scenes)
+    grid_map = bank.grid_map[grid]
+    grid_shift = np.repeat(new_cell_offset[:-1] - cell_offset[scenes], np.diff(grid_map_offset))
+    grid_map = np.where(grid_map >= 0, grid_map + grid_shift, -1)
+
+    ego = bank.ego_agent[scenes]
+
+    def agents(logged, tracked):
+        """Per scene the ego's logged row, then the tracked slots: (B * (1 + N), ...)."""
+        rows = np.concatenate([logged[ego][:, None], tracked.astype(logged.dtype)], axis=1)
+        return rows.reshape((batch * (1 + slots),) + rows.shape[2:])
+
+    xy, yaw = agents(bank.agent_xy, tracks.xy), agents(bank.agent_yaw, tracks.yaw)
+    vel, valid = agents(bank.agent_vel, tracks.velocity), agents(bank.agent_valid, tracks.valid)
+    size = agents(bank.agent_size, tracks.size)
+    return SceneBank(
+        scene_ids=tuple(bank.scene_ids[s] for s in scenes), num_steps=bank.num_steps[scenes],
+        agent_offset=np.arange(batch + 1, dtype=np.int64) * (1 + slots), agent_xy=xy,
+        agent_yaw=yaw, agent_vel=vel, agent_valid=valid, agent_size=size,
+        agent_type=agents(bank.agent_type, tracks.types),
+        ego_agent=np.arange(batch, dtype=np.int64) * (1 + slots),
+        route_xy=bank.route_xy[scenes], route_s=bank.route_s[scenes],
+        route_len=bank.route_len[scenes], seg_offset=seg_offset, seg_a=bank.seg_a[seg],
+        seg_b=bank.seg_b[seg], seg_type=bank.seg_type[seg], seg_light=bank.seg_light[seg],
+        light_states=bank.light_states, grid_origin=bank.grid_origin[scenes],
+        grid_shape=bank.grid_shape[scenes], grid_map_offset=grid_map_offset, grid_map=grid_map,
+        cell_segments=cell_segments.astype(np.int32), cell_distance=bank.cell_distance[cells],
+        cell_m=bank.cell_m, seg_dir=bank.seg_dir[seg], seg_feat=bank.seg_feat[seg],
+        agent_frame=_agent_frame(xy, yaw, vel, size, valid))
+
+
+def _take_ranges(offset: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The indices of CSR ranges `rows` of `offset`, concatenated, and their new offsets."""
+    lengths = offset[rows + 1] - offset[rows]
+    new_offset = np.r_[0, np.cumsum(lengths)].astype(np.int64)
+    index = np.arange(new_offset[-1]) + np.repeat(offset[rows] - new_offset[:-1], lengths)
+    return index, new_offset
+
+
+def _agent_frame(xy, yaw, vel, size, valid) -> np.ndarray:
+    """SceneBank.agent_frame (T, A, 8) from per-agent arrays (A, T, ...) and sizes (A, 2)."""
+    frame = np.zeros((xy.shape[1], len(size), 8), np.float32)
+    frame[..., 0:2] = xy.transpose(1, 0, 2)
+    frame[..., 2] = np.cos(yaw).T
+    frame[..., 3] = np.sin(yaw).T
+    frame[..., 4] = np.linalg.norm(vel, axis=-1).T
+    frame[..., 5] = size[:, 0]
+    frame[..., 6] = size[:, 1]
+    frame[..., 7] = valid.T
+    return frame
 
 
 def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -127,10 +127,10 @@ def main(argv=None) -> int:
 
     torch.manual_seed(args.seed)
     model = build_student(config)
-    if hasattr(model, 'set_target_stats'):
-        _, targets = samples.targets(np.random.default_rng(args.seed).choice(
+    if hasattr(model, 'fit_target_stats'):
+        ego, targets = samples.targets(np.random.default_rng(args.seed).choice(
             len(samples), min(8192, len(samples)), replace=False))
-        model.set_target_stats(targets.mean(0), targets.std(0))
+        model.fit_target_stats(targets, ego[:, 3])
     model.train()
     optim = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
     warmup = max(1, min(100, args.steps // 10))

@@ -41,6 +41,10 @@ class StudentConfig:
     latent: int = field(default=256, metadata={'doc': 'backbone latent size'})
     hidden: int = field(default=256, metadata={'doc': 'decoder hidden width'})
     flow_steps: int = field(default=10, metadata={'doc': 'Euler steps of the flow-matching head'})
+    ego_motion: bool = field(default=False, metadata={
+        'doc': 'VaVAM: estimate the ego speed from the video (an auxiliary head trained on the '
+               "car's measured speed, never an input) and let the flow model the plan's offset "
+               'from driving on at that estimate'})
     camera: CameraSpec = CameraSpec()
 
     def __post_init__(self):
@@ -59,6 +63,7 @@ def ltf_config(**kw) -> StudentConfig:
 
 
 def vavam_config(**kw) -> StudentConfig:
+    kw.setdefault('ego_motion', True)
     return StudentConfig(kind='vavam', waypoints=6, frames=4, frame_stride=2, **kw)
 
 
@@ -115,14 +120,27 @@ class _Student(nn.Module):
     def prepare(self, x: torch.Tensor) -> torch.Tensor:
         return x
 
+    # Modules that read the image (frozen with the backbone; their outputs derive from the latent).
+    PERCEPTION = ('backbone',)
+
+    def _perception(self, name: str) -> bool:
+        return name.split('.', 1)[0] in self.PERCEPTION
+
     def freeze_backbone(self, frozen: bool = True):
-        for p in self.backbone.parameters():
-            p.requires_grad_(not frozen)
-        self.backbone.train(not frozen and self.training)
+        for name, module in self.named_children():
+            if self._perception(name):
+                for p in module.parameters():
+                    p.requires_grad_(not frozen)
+                module.train(not frozen and self.training)
+
+    @property
+    def perception_parameters(self):
+        """The backbone and whatever reads only its latent for perception (frozen together)."""
+        return [p for n, p in self.named_parameters() if self._perception(n)]
 
     @property
     def decoder_parameters(self):
-        return [p for n, p in self.named_parameters() if not n.startswith('backbone.')]
+        return [p for n, p in self.named_parameters() if not self._perception(n)]
 
     def forward(self, obs: CameraObservation) -> torch.Tensor:
         """(B, K, 2) waypoints in metres."""
@@ -183,7 +201,14 @@ def _time_embedding(t: torch.Tensor, size: int = 16) -> torch.Tensor:
 class VaVAMStudent(_Student):
     """Flow matching (rectified flow): x_t = (1 - t) x_0 + t x_1, the net regresses x_1 - x_0;
     inference integrates dx/dt = v(x, t) from the fixed sample x_0 = `noise` (zeros) over t in
-    [0, 1], in per-waypoint standardised units."""
+    [0, 1], in per-waypoint standardised units.
+
+    With `config.ego_motion` the student also reads its own speed off the video: `speed_head` maps
+    the latent to a speed estimate, trained on the car's measured speed (a training target only;
+    the student never receives it), and the flow models the plan's offset from driving straight on
+    at the estimated speed, the prior the LTF-like student gets from its speedometer."""
+
+    PERCEPTION = ('backbone', 'speed_head')
 
     @staticmethod
     def input_channels(config: StudentConfig) -> int:
@@ -195,10 +220,18 @@ class VaVAMStudent(_Student):
         return torch.cat([x, x[:, 3:] - x[:, :-3]], dim=1)
 
     def set_target_stats(self, mean: np.ndarray, std: np.ndarray):
-        """Per-waypoint mean and std (K, 2) of the training targets: the flow runs in these
-        standardised units (noise and data on one scale), stored with the weights."""
+        """Per-waypoint mean and std (K, 2) of the flow's targets (the waypoints, or with
+        ego_motion their offsets from the constant-speed prior; see `fit_target_stats`): the flow
+        runs in these standardised units (noise and data on one scale), stored with the weights."""
         self.target_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
         self.target_std.copy_(torch.as_tensor(std, dtype=torch.float32).clamp_min(0.05))
+
+    def fit_target_stats(self, targets: np.ndarray, speed: np.ndarray):
+        """Set the standardisation from training waypoints (B, K, 2) and measured speeds (B,)."""
+        flow_target = np.array(targets, dtype=np.float64)
+        if self.config.ego_motion:
+            flow_target[..., 0] -= np.asarray(speed)[:, None] * self.config.times[None]
+        self.set_target_stats(flow_target.mean(0), flow_target.std(0))
 
     def __init__(self, config: StudentConfig = vavam_config()):
         super().__init__(config)
@@ -209,10 +242,30 @@ class VaVAMStudent(_Student):
             nn.Linear(2 * k + 16 + config.latent + 3, config.hidden), nn.GELU(),
             nn.Linear(config.hidden, config.hidden), nn.GELU(),
             nn.Linear(config.hidden, 2 * k))
+        if config.ego_motion:
+            self.speed_head = nn.Sequential(nn.Linear(config.latent, 64), nn.GELU(),
+                                            nn.Linear(64, 1))
         # The fixed noise sample inference starts from: the noise distribution's mean, so the plan
         # is the flow's central one (measured on held-out pretrain scenes at step 250 of BC: ADE@3 s
         # 2.0 m from zeros vs 3.9 m from one N(0, I) draw).
         self.register_buffer('noise', torch.zeros(2 * k))
+
+    def estimate_speed(self, latent: torch.Tensor) -> torch.Tensor:
+        """(B,) m/s read off the video (ego_motion students; zeros otherwise)."""
+        if not self.config.ego_motion:
+            return torch.zeros(latent.shape[0])
+        return nn.functional.softplus(self.speed_head(latent)[:, 0]) * 10.0
+
+    def _prior(self, latent: torch.Tensor, speed: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, K, 2) plan of driving straight on (zeros without ego_motion): at the estimated
+        speed when planning; in training at the measured `speed`, so the flow learns the offset
+        from the true constant-speed plan and the speed head alone answers for reading the
+        speed (with a raw estimate the flow's targets start tens of standard deviations out)."""
+        prior = torch.zeros(latent.shape[0], self.config.waypoints, 2)
+        if self.config.ego_motion:
+            v = self.estimate_speed(latent).detach() if speed is None else speed
+            prior[..., 0] = v[:, None] * self.times[None]
+        return prior
 
     def _v(self, x, t, latent, command):
         return self.velocity(torch.cat([x, _time_embedding(t), latent, _one_hot(command)], dim=1))
@@ -225,17 +278,24 @@ class VaVAMStudent(_Student):
         for i in range(n):
             t = torch.full((b,), i / n)
             x = x + self._v(x, t, latent, command) / n
-        return x.view(b, self.config.waypoints, 2) * self.target_std + self.target_mean
+        return self._prior(latent) + x.view(b, self.config.waypoints, 2) * self.target_std + \
+            self.target_mean
 
     def loss(self, latent, speed, accel, command, target, weights=None):
-        """Flow-matching loss on the normalised target; `weights` (K,) weight the waypoints."""
+        """Flow-matching loss on the normalised target; `weights` (K,) weight the waypoints. With
+        ego_motion, plus the speed estimate's L1 error to the measured `speed` (in units of
+        10 m/s); the speed is a training target here, never an input."""
         b, k = target.shape[0], self.config.waypoints
-        x1 = ((target - self.target_mean) / self.target_std).reshape(b, 2 * k)
+        x1 = ((target - self._prior(latent, speed) - self.target_mean) / self.target_std
+              ).reshape(b, 2 * k)
         x0 = torch.randn_like(x1)
         t = torch.rand(b)
         xt = (1 - t[:, None]) * x0 + t[:, None] * x1
         err = (self._v(xt, t, latent, command) - (x1 - x0)).pow(2).view(b, k, 2).sum(-1)
-        return (err * waypoint_weights(weights, b, k)).sum(-1).mean()
+        flow = (err * waypoint_weights(weights, b, k)).sum(-1).mean()
+        if not self.config.ego_motion or speed is None:
+            return flow
+        return flow + (self.estimate_speed(latent) - speed).abs().mean() / 10.0
 
 
 def build_student(config: StudentConfig) -> _Student:

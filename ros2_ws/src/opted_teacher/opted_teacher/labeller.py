@@ -9,9 +9,12 @@ baseline.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from opted_teacher.perception import PerceivedAgents
 
 
 class LabelRequestError(ValueError):
@@ -25,11 +28,14 @@ class UnknownSceneError(LabelRequestError):
 @dataclass(frozen=True)
 class StudentStates:
     """B student states: scene_ids (B,) str, steps (B,) int log step, ego (B, 6) dynamics state
-    (rear-axle x, y, yaw in the scene frame `map`, speed, acceleration, steering)."""
+    (rear-axle x, y, yaw in the scene frame `map`, speed, acceleration, steering); agents: the
+    other agents as perceived at each state, for labellers that drive among traffic (None: the
+    scene's log, which the labeller knows)."""
 
     scene_ids: tuple[str, ...]
     steps: np.ndarray
     ego: np.ndarray
+    agents: tuple[PerceivedAgents, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -61,9 +67,12 @@ def validate_times(times: np.ndarray, max_horizon_s: float) -> np.ndarray:
     if times.ndim != 2 or times.shape[1] == 0:
         raise LabelRequestError(f'waypoint_times: expected shape (B, H>0), got {times.shape}')
     if not np.all(np.isfinite(times)):
-        raise LabelRequestError('waypoint_times: contains a non-finite value')
+        b, h = np.argwhere(~np.isfinite(times))[0]
+        raise LabelRequestError(f'waypoint_times: non-finite value {times[b, h]} at index {h}')
     if np.any(np.diff(times, axis=1) <= 0.0):
-        raise LabelRequestError('waypoint_times: times must strictly increase')
+        b, h = np.argwhere(np.diff(times, axis=1) <= 0.0)[0]
+        raise LabelRequestError(f'waypoint_times: times must strictly increase, got '
+                                f'{times[b, h]} then {times[b, h + 1]} at index {h + 1}')
     if np.any(times[:, 0] <= 0.0) or np.any(times[:, -1] > max_horizon_s):
         raise LabelRequestError(
             f'waypoint_times: times must lie in (0, {max_horizon_s}] s, '

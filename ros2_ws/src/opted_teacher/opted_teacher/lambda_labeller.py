@@ -2,6 +2,8 @@
 state in forked copies of the render-free simulator, let it drive K steps with its mean actions
 over the bicycle model and log-replayed traffic, and resample the rear-axle positions it drives
 through to the student's waypoint times, in the student's base_link frame at the state.
+Given perceived agents (perception.py) instead, the traffic is those objects extrapolated at
+constant velocity, the way a real stack without the log's future would have to label.
 
 Batched and deterministic. A teacher is anything with `act(sim) -> (mean, std)`, both (N, 2) in
 physical units (acceleration m/s^2, steering rad), read from the simulator's current state.
@@ -9,15 +11,17 @@ physical units (acceleration m/s^2, steering rad), read from the simulator's cur
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, Sequence
 
 import numpy as np
 import torch
 
+from opted_sim.bank import with_agents
 from opted_sim.simulator import SimConfig, Simulator
 from opted_teacher.labeller import (
     LabelBatch, LabelRequestError, StudentStates, UnknownSceneError, validate_times,
 )
+from opted_teacher.perception import PerceivedAgents, constant_velocity_tracks
 from opted_teacher.policy import ACTION_SCALE
 from opted_teacher.ppo import obs_to_torch
 
@@ -80,17 +84,21 @@ class Lambda:
         return self.horizon_steps * self.dt
 
     def label(self, scenes: np.ndarray, steps: np.ndarray, ego: np.ndarray,
-              times: np.ndarray) -> Labels:
+              times: np.ndarray, agents: Sequence[PerceivedAgents] | None = None) -> Labels:
         """scenes, steps: (B,) bank scene index and log step of each student state; ego: (B, 6)
-        dynamics state (rear axle); times: (H,) or (B, H) s after the state."""
+        dynamics state (rear axle); times: (H,) or (B, H) s after the state; agents: the other
+        agents perceived at each state, in place of the scene's logged ones (None: the log)."""
         scenes = np.asarray(scenes, np.int64)
         batch = len(scenes)
         times = np.broadcast_to(np.asarray(times, np.float64), (batch, np.shape(times)[-1]))
         times = validate_times(times, self.max_horizon_s)
         if np.any(scenes < 0) or np.any(scenes >= self.base.bank.num_scenes):
             raise LabelRequestError('scenes: index outside the scene bank')
-        sim = self.base.fork(np.zeros(batch, np.int64))
-        sim.set_ego_state(np.arange(batch), scenes, steps, ego, reset_episode=True)
+        if agents is None:
+            sim, sim_scenes = self.base.fork(np.zeros(batch, np.int64)), scenes
+        else:
+            sim, sim_scenes = self._perceived_traffic(scenes, steps, agents), np.arange(batch)
+        sim.set_ego_state(np.arange(batch), sim_scenes, steps, ego, reset_episode=True)
         if hasattr(self.teacher, 'reset'):
             self.teacher.reset(batch)
         mean0, std0 = self.teacher.act(sim)
@@ -106,6 +114,15 @@ class Lambda:
             reached[:, k] = sim.state.t > before          # the log had a step left to drive
             mean, _ = self.teacher.act(sim)
         return Labels(*_resample(rollout, reached, times, self.dt), mean0, std0, rollout)
+
+    def _perceived_traffic(self, scenes, steps, agents) -> Simulator:
+        """One env per state over a bank whose scene b is scenes[b] with agents[b] extrapolated."""
+        if len(agents) != len(scenes):
+            raise LabelRequestError(f'agents: {len(agents)} perceptions for {len(scenes)} states')
+        bank = self.base.bank
+        tracks = constant_velocity_tracks(agents, steps, self.horizon_steps, self.dt,
+                                          bank.agent_xy.shape[1])
+        return Simulator(with_agents(bank, scenes, tracks), len(scenes), self.base.config)
 
 
 def _resample(rollout, reached, times, dt):
@@ -139,7 +156,7 @@ class TeacherLabeller:
         steps = np.asarray(states.steps, np.int64)
         if np.any(steps < 0) or np.any(steps >= self.labeller.base.bank.num_steps[scenes] - 1):
             raise LabelRequestError('state.step: outside the scene log')
-        labels = self.labeller.label(scenes, steps, states.ego, times)
+        labels = self.labeller.label(scenes, steps, states.ego, times, states.agents)
         return LabelBatch(labels.waypoints, labels.valid, labels.action_mean, labels.action_std)
 
 

@@ -84,9 +84,10 @@ def hop_latencies(times: PublishTimes, dt_ns: int) -> dict[str, dict[str, float]
 
 def _run(checkpoint, scenes, scene_index, sim_parameters=(), steps=None):
     import rclpy
+    from opted_sim.ros import network
     from opted_trainer.ros.graph import DrivingGraph
     context = rclpy.Context()
-    rclpy.init(context=context)
+    network.init(context=context)
     try:
         graph = DrivingGraph(checkpoint, scenes, scene_index, context=context,
                              sim_parameters=list(sim_parameters))

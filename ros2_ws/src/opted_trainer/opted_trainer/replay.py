@@ -55,23 +55,105 @@ class Replay:
         return self.bag.warnings
 
 
-def recording_of(bag: Bag) -> Recording:
-    """The episode in the bag, as the graph's EpisodeRecorder filled it (by message type, so
-    remapped topic names do not matter)."""
-    recording = Recording()
-    last_step = None
+def recordings_of(bag: Bag) -> list[Recording]:
+    """Every episode in the bag, in order, as the graph's EpisodeRecorder filled each (by message
+    type, so remapped topic names do not matter). Each type's stream is cut where its stamp goes
+    back (a new episode starts at step 0; a re-sent state repeats its stamp) or, for SceneState,
+    where the scene changes; the i-th piece of every stream is episode i (the topics of one step
+    reach the recorder in no fixed order)."""
+    from opted_trainer.episode import stamp_ns
+    adders = {SCENE_STATE: Recording.add_scene_state, EPISODE_STATUS: Recording.add_episode_status,
+              WAYPOINT_PLAN: Recording.add_plan}
+    pieces: dict[str, list[list]] = {kind: [] for kind in adders}
+    last: dict[str, tuple] = {}
     for m in bag.messages:
-        if m.msgtype == SCENE_STATE:
-            if last_step is not None and m.msg.step < last_step:    # (a re-sent state repeats)
-                raise ValueError(f'{bag.path}: more than one episode (a bag of `opted graph '
-                                 '--train`); replay scores a one-episode bag')
-            last_step = m.msg.step
-            recording.add_scene_state(m.msg)
-        elif m.msgtype == EPISODE_STATUS:
-            recording.add_episode_status(m.msg)
-        elif m.msgtype == WAYPOINT_PLAN:
-            recording.add_plan(m.msg)
-    return recording
+        if m.msgtype not in adders:
+            continue
+        key = (stamp_ns(m.msg.header.stamp), getattr(m.msg, 'scene_id', None))
+        previous = last.get(m.msgtype)
+        if previous is None or key[0] < previous[0] or key[1] != previous[1]:
+            pieces[m.msgtype].append([])
+        last[m.msgtype] = key
+        pieces[m.msgtype][-1].append(m.msg)
+    episodes = []
+    for i in range(len(pieces[SCENE_STATE])):
+        recording = Recording()
+        for kind, add in adders.items():
+            for msg in (pieces[kind][i] if i < len(pieces[kind]) else []):
+                add(recording, msg)
+        episodes.append(recording)
+    return [e for e in episodes if e.steps > 0]
+
+
+def recording_of(bag: Bag) -> Recording:
+    """The episode of a one-episode bag (`opted graph --bag`)."""
+    episodes = recordings_of(bag)
+    if len(episodes) > 1:
+        raise ValueError(f'{bag.path}: {len(episodes)} episodes (a bag of `opted graph --train`); '
+                         'score it with `replay_run`')
+    return episodes[0] if episodes else Recording()
+
+
+def trainer_episodes(bag: Bag) -> list[dict]:
+    """The trainer's per-episode reports (`/trainer/output/episode`, JSON rows of log.csv)."""
+    return [json.loads(m.msg.data) for m in bag.messages
+            if m.topic.endswith('/trainer/output/episode')]
+
+
+def phases_of(recordings: list[Recording], reports: list[dict]) -> list[tuple[str, list[int]]]:
+    """Consecutive episodes of one trainer mode as (name, episode indices): e.g. an evaluation
+    before training, the training episodes, the evaluation after. Reports pair with recordings
+    in order, checked by scene id; without reports every episode is one phase 'episodes'."""
+    if not reports:
+        return [('episodes', list(range(len(recordings))))]
+    if len(reports) < len(recordings):
+        recordings = recordings[:len(reports)]        # an episode cut off before its report
+    phases: list[tuple[str, list[int]]] = []
+    for i, (recording, report) in enumerate(zip(recordings, reports)):
+        if report.get('scene_id') != recording.scene_id:
+            raise ValueError(f"episode {i}: the trainer reported scene '{report.get('scene_id')}'"
+                             f" where the bag drove '{recording.scene_id}'")
+        mode = report.get('mode', 'episodes')
+        if not phases or phases[-1][0].split(' ')[0] != mode:
+            same = sum(name.split(' ')[0] == mode for name, _ in phases)
+            phases.append((f'{mode} {same + 1}' if same else mode, []))
+        phases[-1][1].append(i)
+    return phases
+
+
+def replay_run(bag_path: str | Path, scenes: str | None = None, out: str | Path | None = None
+               ) -> dict:
+    """Score every phase of a several-episode bag (`opted graph --train --bag`, `opted demo`) from
+    the bag alone: {phase: metrics over its episodes}, as the graph's `evaluate_scenes` scores a
+    set; with `out`, also metrics.json there."""
+    from opted_sim.scenes.sources import load_scene_set
+    from opted_trainer.episode import driven_of
+    bag = read_bag(bag_path)
+    recordings = recordings_of(bag)
+    if not recordings:
+        raise ValueError(f'{bag_path}: no complete state (SceneState + EpisodeStatus of step 0)')
+    spec = scenes or bag.custom_data.get('opted.scenes')
+    if spec in (None, 'given in process'):
+        spec = 'womd:all'
+    by_id = {s.scene_id: s for s in load_scene_set(spec)}
+    missing = sorted({r.scene_id for r in recordings} - set(by_id))
+    if missing:
+        raise ValueError(f"scenes {missing[:3]} are not in the scene set '{spec}' (--scenes)")
+    config = sim_config_of(bag)
+    result = {'bag': str(bag.path), 'complete': bag.complete, 'warnings': bag.warnings,
+              'episodes': len(recordings), 'phases': {}}
+    for name, indices in phases_of(recordings, trainer_episodes(bag)):
+        chosen = [recordings[i] for i in indices if recordings[i].done]
+        if not chosen:
+            continue
+        bank = pack_scenes([by_id[r.scene_id] for r in chosen])
+        scored = evaluate(driven_of(chosen, bank, config.vehicle, config.warmup_steps))
+        result['phases'][name] = {'episodes': len(chosen), 'metrics': {
+            k: float(v) for k, v in scored.items() if isinstance(v, (int, float))}}
+    if out is not None:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        metrics.write_json(Path(out) / 'metrics.json', result)
+    return result
 
 
 def _dataclass_from(kind, values: dict):
@@ -319,6 +401,8 @@ def main(argv=None) -> int:
     folder = args.bag.parent if args.bag.is_file() else args.bag
     out = args.out or folder.with_name(folder.name + '-replay')
     try:
+        if len(recordings_of(read_bag(args.bag))) > 1:
+            return _main_run(args, out)
         result = replay(args.bag, out, args.scenes, args.relabel, video=not args.no_video)
     except (ValueError, FileNotFoundError) as exc:
         raise SystemExit(f'opted replay: {exc}') from None
@@ -345,4 +429,21 @@ def main(argv=None) -> int:
         print(text)
     for name, path in result.files.items():
         print(f'{name}: {path}')
+    return 0
+
+
+def _main_run(args, out: Path) -> int:
+    """A several-episode bag: the metrics of each phase (evaluation before, training, after)."""
+    if args.relabel is not None:
+        raise ValueError('--relabel takes a one-episode bag')
+    result = replay_run(args.bag, args.scenes, out)
+    print(f"{args.bag}: {result['episodes']} episodes replayed from the bag"
+          + ('' if result['complete'] else ' (incomplete bag)'))
+    for text in result['warnings']:
+        print(f'warning: {text}')
+    print(metrics.markdown_table({f"{name} ({phase['episodes']} episodes)": {
+        k: {'mean': v} for k, v in phase['metrics'].items()}
+        for name, phase in result['phases'].items()}))
+    print(f"metrics: {out / 'metrics.json'} (summary.png and bev.mp4 are written for a "
+          'one-episode bag)')
     return 0

@@ -7,6 +7,8 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
+from opted_sim.ros import network
+
 
 def run_node(make_node: Callable[[], Node], args=None) -> int:
     """Init rclpy, build the node, spin it; a signal or a shutdown of the context is a clean exit.
@@ -15,7 +17,7 @@ def run_node(make_node: Callable[[], Node], args=None) -> int:
     `ExternalShutdownException`; that is how `ros2 launch` and process managers stop a node, so it is
     not an error (exit status 0, no traceback).
     """
-    rclpy.init(args=args)
+    network.init(args=args)          # local-host discovery unless the user exported otherwise
     node = None
     try:
         node = make_node()

@@ -19,6 +19,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
 from opted_sim.bank import pack_scenes
+from opted_sim.ros import network
 from opted_sim.ros.log_replay_source import LogReplaySource
 from opted_sim.scenes.sources import REPO, WOMD_DIR
 from opted_sim.scenes.womd import load_womd_file
@@ -58,7 +59,9 @@ def main(argv=None) -> int:
     parser.add_argument('--scene', default=DEFAULT_SCENE, help=f'file in {WOMD_DIR}')
     parser.add_argument('--teacher', type=Path, default=DEFAULT_TEACHER, help='teacher.pt')
     parser.add_argument('--steps', type=int, default=40, help='states to label (10 Hz)')
+    network.add_arguments(parser)
     args = parser.parse_args(argv)
+    net = network.from_arguments(args)
     scenes = load_womd_file(WOMD_DIR / args.scene)
     bank = pack_scenes(scenes)
     teacher = lambda_from_checkpoint(args.teacher, bank, 40)
@@ -66,7 +69,7 @@ def main(argv=None) -> int:
     labeller = TeacherLabeller(teacher)
     last = int(bank.num_steps[0]) - 41            # 4 s of log must remain after each state
     steps = min(args.steps, last + 1)
-    rclpy.init()
+    network.init(net)
     try:
         source = LogReplaySource(Simulator(bank, 1, config), scene=0)
         server = LabelServer(labeller)

@@ -1,0 +1,195 @@
+"""`scripts/opted demo`: the main job. OPTED fine-tuning of the shipped camera student through the
+ROS 2 graph on shipped real scenes, scored before and after, with the bag, a table and plots.
+
+1. `opted graph --train opted` (graph.py): the simulator, camera student, MPC controller, the
+   teacher's Lambda label service and the trainer node drive `--epochs` passes over `--scenes`
+   (real WOMD training ego-episodes) in lockstep; the trainer labels every visited state at the
+   student's waypoint times, fills the FIFO buffer and updates the planning decoder after every
+   episode; the student reloads the new weights. The same graph scores the student closed loop
+   on the training scenes before and after (the trainer in eval mode); everything on the bus is
+   captured in an MCAP bag.
+2. The base and the fine-tuned student are scored on held-out real episodes (`--heldout`, the
+   test split, never trained or tuned on) with the same cores in process (closed_loop.drive; the
+   graph drives a scene identically, tests/test_graph.py), so the table also shows whether the
+   gain carries over to scenes the student has not seen.
+3. The run folder (`--out`, default runs/demo/<UTC time>) gets `summary.md` (the table, the
+   command, the wall time), `scores.png`, `curve.png`, and the graph's own `student.pt`,
+   `log.csv`, `eval.json`, `args.json` and `bag/`.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+from opted_sim import metrics
+from opted_sim.atomic import write_text_atomic
+from opted_sim.paths import repo_root
+from opted_sim.run_folder import save_figure
+
+REPO = repo_root()
+DEFAULT_STUDENT = REPO / 'checkpoints' / 'student-ltf' / 'student.pt'
+DEFAULT_TEACHER = REPO / 'checkpoints' / 'teacher-attention' / 'teacher.pt'
+# What the table shows, in this order (keys of opted_sim.closed_loop.evaluate).
+SHOWN = ('scene_score', 'km_per_infraction', 'collision_at_fault_rate', 'offroad_rate',
+         'corridor_exit_rate', 'progress', 'jerk_w1_lon_mps3', 'jerk_w1_lat_mps3')
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog='opted demo', description=__doc__.split('\n\n')[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--checkpoint', type=Path, default=DEFAULT_STUDENT, help='student to fine-tune')
+    p.add_argument('--teacher', type=Path, default=DEFAULT_TEACHER, help='teacher checkpoint')
+    p.add_argument('--scenes', default='womd:train:16',
+                   help='training ego-episodes (scored before and after through the graph)')
+    p.add_argument('--heldout', default='womd:test:16',
+                   help="held-out episodes scored in process before and after ('' skips)")
+    p.add_argument('--epochs', type=int, default=2, help='passes over --scenes')
+    p.add_argument('--out', type=Path, default=None, help='run folder (default runs/demo/<time>)')
+    p.add_argument('--no-bag', action='store_true', help='do not record the MCAP bag')
+    p.add_argument('--threads', type=int, default=1, help='torch threads')
+    return p
+
+
+def heldout_scores(checkpoints: dict[str, Path], spec: str) -> dict[str, dict]:
+    """Closed-loop metrics of each student on `spec`, through the renderer and the MPC."""
+    from opted_sim.bank import pack_scenes
+    from opted_sim.closed_loop import drive, evaluate
+    from opted_sim.render.rasterizer import Rasterizer
+    from opted_sim.scenes.sources import load_scene_set
+    from opted_student.driver import CameraStudentDriver
+    from opted_student.models import load_student
+    scenes = load_scene_set(spec)
+    bank, renderer = pack_scenes(scenes), Rasterizer(scenes)
+    out = {}
+    for name, path in checkpoints.items():
+        model = load_student(path)[0]
+        out[name] = {k: float(v) for k, v in evaluate(drive(
+            bank, CameraStudentDriver(model, renderer))).items() if isinstance(v, (int, float))}
+    return out
+
+
+def _rows(log_csv: Path) -> list[dict]:
+    with open(log_csv, newline='') as f:
+        return [r for r in csv.DictReader(f) if r['mode'] == 'train']
+
+
+def plot_curve(log_csv: Path, png: Path) -> None:
+    """Per training episode: the label loss of the student's plans (before the update) and the
+    buffer loss before and after each update."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    rows = _rows(log_csv)
+    k = list(range(1, len(rows) + 1))
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(k, [float(r['loss']) for r in rows], '.-', label="episode's label loss (new states)")
+    updated = [(i, r) for i, r in zip(k, rows) if r['iteration'] != '']
+    ax.plot([i for i, _ in updated], [float(r['buffer_loss_before']) for _, r in updated],
+            label='buffer loss before update')
+    ax.plot([i for i, _ in updated], [float(r['buffer_loss_after']) for _, r in updated],
+            label='buffer loss after update')
+    ax.set_xlabel('training episode')
+    ax.set_ylabel('weighted L1 to teacher labels (m)')
+    ax.set_yscale('log')
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    save_figure(fig, png)
+
+
+def plot_scores(table: dict[str, dict[str, dict]], png: Path) -> None:
+    """Bars of the scene score and the infraction rates, before vs after, per scene set."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    import numpy as np
+    keys = ('scene_score', 'collision_at_fault_rate', 'offroad_rate', 'corridor_exit_rate')
+    fig, axes = plt.subplots(1, len(table), figsize=(5 * len(table), 3.5), squeeze=False)
+    for ax, (title, phases) in zip(axes[0], table.items()):
+        x = np.arange(len(keys))
+        for j, (phase, result) in enumerate(phases.items()):
+            ax.bar(x + (j - 0.5) * 0.38, [result.get(k, np.nan) for k in keys], 0.38, label=phase)
+        ax.set_xticks(x, [k.replace('_rate', '').replace('_', ' ') for k in keys], fontsize=8)
+        ax.set_ylim(0, 1)
+        ax.set_title(title, fontsize=9)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, png)
+
+
+def summary_markdown(command: str, table: dict[str, dict[str, dict]], rows: list[dict],
+                     wall_s: float, out: Path) -> str:
+    lines = ['# OPTED fine-tuning through the ROS 2 graph (`scripts/opted demo`)', '',
+             f'Command: `{command}`  ', f'Wall time: {wall_s:.0f} s  ',
+             f'Training episodes: {len(rows)}, labelled states: '
+             f'{sum(int(r["states"]) for r in rows)}, decoder updates: '
+             f'{sum(r["iteration"] != "" for r in rows)}', '']
+    for title, phases in table.items():
+        lines += [f'## {title}', '', metrics.markdown_table(
+            {phase: {k: {'mean': v} for k, v in result.items() if k in SHOWN}
+             for phase, result in phases.items()}), '']
+    lines += ['Files: `student.pt` (the fine-tuned student), `log.csv` (one row per episode), '
+              '`eval.json`, `curve.png`, `scores.png`'
+              + (', `bag/` (MCAP; `opted replay` scores a one-episode bag)'
+                 if (out / 'bag').exists() else '') + '.', '']
+    return '\n'.join(lines)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    for path, what in ((args.checkpoint, 'student'), (args.teacher, 'teacher')):
+        if not path.is_file():
+            raise SystemExit(f'opted demo: no {what} checkpoint at {path}')
+    if args.epochs < 1:
+        raise SystemExit(f'opted demo: --epochs must be >= 1 (got {args.epochs})')
+    out = args.out or REPO / 'runs' / 'demo' / datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%S')
+    if (out / 'log.csv').exists():
+        raise SystemExit(f'opted demo: {out} holds a run already; pass another --out')
+    from opted_sim.scenes.sources import load_scene_set
+    load_scene_set(args.scenes)              # a bad scene set fails here, before ROS starts
+    if args.heldout:
+        load_scene_set(args.heldout)
+    started = time.perf_counter()
+    print(f'OPTED through the ROS graph: {args.epochs} passes over {args.scenes}, scored before '
+          f'and after; run folder {out}', flush=True)
+    from opted_trainer.ros import graph
+    graph_argv = ['--train', 'opted', '--checkpoint', str(args.checkpoint),
+                  '--teacher', str(args.teacher), '--scenes', args.scenes,
+                  '--eval-scenes', args.scenes, '--epochs', str(args.epochs),
+                  '--run-dir', str(out), '--threads', str(args.threads)]
+    if not args.no_bag:
+        graph_argv += ['--bag', str(out / 'bag')]
+    status = graph.main(graph_argv)
+    if status:
+        return status
+    scores = metrics.read_json(out / 'eval.json')
+    if 'after' not in scores:
+        print('opted demo: the graph run stopped before the final evaluation; '
+              f'what it wrote is in {out}')
+        return 1
+    table = {f'Training scenes ({args.scenes}), through the graph':
+             {'base': scores['before'], '+ OPTED': scores['after']}}
+    if args.heldout:
+        print(f'scoring base and fine-tuned students on held-out {args.heldout} ...', flush=True)
+        held = heldout_scores({'base': args.checkpoint, '+ OPTED': out / 'student.pt'},
+                              args.heldout)
+        table[f'Held-out scenes ({args.heldout}), in process'] = held
+        metrics.write_json(out / 'heldout.json', held)
+    rows = _rows(out / 'log.csv')
+    plot_curve(out / 'log.csv', out / 'curve.png')
+    plot_scores(table, out / 'scores.png')
+    text = summary_markdown('scripts/opted demo ' + ' '.join(argv), table, rows,
+                            time.perf_counter() - started, out)
+    write_text_atomic(out / 'summary.md', text)
+    print('\n' + text)
+    print(f'summary: {out / "summary.md"}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
