@@ -9,7 +9,7 @@ from helpers import small_student
 def pytest_configure(config):
     # Keep this run's DDS traffic away from other runs and other machines: a random domain,
     # localhost-only discovery. Must be set before any rclpy.init().
-    os.environ['ROS_DOMAIN_ID'] = str(random.SystemRandom().randint(1, 200))
+    os.environ['ROS_DOMAIN_ID'] = str(random.SystemRandom().randint(1, 101))
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 
 

@@ -180,6 +180,38 @@ def test_lambda_label_service_on_a_log_replay_source(ros_context):
     late = _call(executor, client, LabelState.Request(state=msg, waypoint_times=TIMES))
     assert late.status == LabelState.Response.STATUS_INVALID_REQUEST
     assert 'log ends' in late.message
+
+    # The batch service: each state gets what the one-state service answers it, in one call.
+    import copy
+    from opted_interfaces.srv import LabelStates
+    batch_client = peer.create_client(LabelStates, '/teacher/label_states')
+    assert batch_client.wait_for_service(timeout_sec=10.0)
+    good, unknown_state, late_state, nan_state = (copy.deepcopy(msg) for _ in range(4))
+    good.step, late_state.step = 20, 80
+    unknown_state.scene_id, unknown_state.step = 'elsewhere#1', 20
+    nan_state.step, nan_state.ego.yaw = 20, float('nan')
+    shifted = copy.deepcopy(good)
+    shifted.step, shifted.ego.x = 30, shifted.ego.x + 1.0
+    batch = [good, unknown_state, late_state, nan_state, shifted]
+    several = _call(executor, batch_client, LabelStates.Request(states=batch, waypoint_times=TIMES))
+    assert several.status == LabelStates.Response.STATUS_OK and len(several.labels) == 5
+    for state, label in zip(batch, several.labels):
+        single = _call(executor, client, LabelState.Request(state=state, waypoint_times=TIMES))
+        assert (label.status, label.message) == (single.status, single.message)
+        np.testing.assert_allclose([(w.t, w.x, w.y) for w in label.plan.waypoints],
+                                   [(w.t, w.x, w.y) for w in single.plan.waypoints], atol=1e-9)
+        assert list(label.valid) == list(single.valid)
+    assert [label.status for label in several.labels] == [
+        0, LabelState.Response.STATUS_UNKNOWN_SCENE, LabelState.Response.STATUS_INVALID_REQUEST,
+        LabelState.Response.STATUS_INVALID_REQUEST, 0]
+    assert 'state.ego.yaw' in several.labels[3].message
+    partial = _call(executor, batch_client, LabelStates.Request(
+        states=[late_state], waypoint_times=TIMES, allow_partial=True)).labels[0]
+    assert partial.status == 0 and not all(partial.valid) and any(partial.valid)
+    refused = _call(executor, batch_client, LabelStates.Request(states=batch,
+                                                                waypoint_times=[1.0, 0.5]))
+    assert refused.status == LabelStates.Response.STATUS_INVALID_REQUEST and not refused.labels
+    assert 'strictly increase' in refused.message
     executor.shutdown()
     for node in (source, server, peer):
         node.destroy_node()
@@ -203,7 +235,7 @@ def test_discovery_stays_on_this_host_unless_asked_and_bad_settings_are_named():
                          env)['discovery'] == 'LOCALHOST'
     assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST' and 'ROS_STATIC_PEERS' not in env
     for bad, match in ((dict(discovery='internet'), "discovery: 'internet'"),
-                       (dict(domain_id=150), 'domain_id: 150'),
+                       (dict(domain_id=233), 'domain_id: 233'),
                        (dict(static_peers='a b'), 'static_peers')):
         with pytest.raises(ValueError, match=match):
             NetworkConfig(**bad)

@@ -21,7 +21,9 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/StudentSample.msg"
   "msg/TrackedObject.msg"
   "msg/TrackedObjects.msg"
+  "msg/StateLabel.msg"
   "srv/LabelState.srv"
+  "srv/LabelStates.srv"
   DEPENDENCIES builtin_interfaces std_msgs geometry_msgs
 )
 

@@ -8,7 +8,7 @@ the RMW when a context starts); the domain id goes to `rclpy.init(domain_id=...)
 |---|---|---|
 | discovery range | `ROS_AUTOMATIC_DISCOVERY_RANGE` if the user exported it, else `LOCALHOST` | `--discovery subnet` (other machines on the subnet), `off`, `localhost` |
 | static peers | `ROS_STATIC_PEERS` if exported, else none | `--static-peers host1;host2` (unicast peers, e.g. a worker group on another machine) |
-| domain id | `ROS_DOMAIN_ID` if exported, else 0 | `--domain-id N` (0..101 or 215..232, the ids safe for every RMW on Linux) |
+| domain id | `ROS_DOMAIN_ID` if exported, else 0 | `--domain-id N` (0..232, the RMW's limit on Linux; 0..101 and 215..232 never clash with ephemeral ports) |
 
 Crossing machines is therefore always a deliberate act: a flag on the command line or a
 variable the user exported; nothing in the project widens discovery by itself.
@@ -25,8 +25,11 @@ RANGES = {'localhost': 'LOCALHOST', 'subnet': 'SUBNET', 'off': 'OFF',
 DEFAULT_RANGE = 'LOCALHOST'
 
 
+MAX_DOMAIN_ID = 232        # the largest id whose ports fit below 65535 (DDS port mapping, Linux)
+
+
 def _valid_domain(domain_id: int) -> bool:
-    return 0 <= domain_id <= 101 or 215 <= domain_id <= 232
+    return 0 <= domain_id <= MAX_DOMAIN_ID
 
 
 @dataclass(frozen=True)
@@ -41,8 +44,8 @@ class NetworkConfig:
             raise ValueError(f"NetworkConfig.discovery: '{self.discovery}' is not one of "
                              f"{sorted(RANGES)}")
         if self.domain_id is not None and not _valid_domain(self.domain_id):
-            raise ValueError(f'NetworkConfig.domain_id: {self.domain_id} is outside 0..101 and '
-                             '215..232 (the domain ids every RMW supports on Linux)')
+            raise ValueError(f'NetworkConfig.domain_id: {self.domain_id} is outside '
+                             f'0..{MAX_DOMAIN_ID} (the domain ids the RMW supports on Linux)')
         if self.static_peers is not None and any(c.isspace() for c in self.static_peers.strip()):
             raise ValueError(f"NetworkConfig.static_peers: '{self.static_peers}' must be "
                              "';'-separated host names or addresses without spaces")
@@ -67,7 +70,7 @@ def resolve(config: NetworkConfig, env: MutableMapping[str, str] = os.environ) -
         except ValueError:
             raise ValueError(f"ROS_DOMAIN_ID: '{text}' is not an integer") from None
         if not _valid_domain(domain):
-            raise ValueError(f'ROS_DOMAIN_ID: {domain} is outside 0..101 and 215..232')
+            raise ValueError(f'ROS_DOMAIN_ID: {domain} is outside 0..{MAX_DOMAIN_ID}')
     return {'discovery': discovery, 'static_peers': peers, 'domain_id': domain}
 
 

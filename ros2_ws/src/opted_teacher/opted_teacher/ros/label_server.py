@@ -1,6 +1,9 @@
 """Teacher node: answers LabelState service calls with a labeller's plan at the student's state.
 
-Service `~/label_state` (opted_interfaces/srv/LabelState). The node only converts messages and
+Services `~/label_state` (opted_interfaces/srv/LabelState, one state) and `~/label_states`
+(LabelStates: up to `max_batch` states with shared waypoint times, labelled in one batch of the
+core, the way the trainer sends a finished episode; each state gets the answer the one-state
+service would give it, a bad state is refused alone). The node only converts messages and
 validates; the labelling itself is the pure core in `opted_teacher.labeller`. Every request is
 checked before it reaches the core (sizes, finiteness of every number, waypoint times in
 (0, horizon] and strictly increasing); a refusal is STATUS_INVALID_REQUEST with a message naming
@@ -21,8 +24,8 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-from opted_interfaces.msg import ActionDistribution, TrackedObjects, Waypoint
-from opted_interfaces.srv import LabelState
+from opted_interfaces.msg import ActionDistribution, StateLabel, TrackedObjects, Waypoint
+from opted_interfaces.srv import LabelState, LabelStates
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
@@ -53,6 +56,8 @@ class LabelServerConfig:
         'doc': 'TrackedObjects messages kept for stamp matching (also the QoS depth), >= 1'})
     max_waypoints: int = field(default=64, metadata={
         'doc': 'the most waypoint_times one request may ask for, >= 1'})
+    max_batch: int = field(default=1024, metadata={
+        'doc': 'the most states one LabelStates call may carry, >= 1'})
 
     def __post_init__(self):
         if self.agents_source not in AGENTS_SOURCES:
@@ -62,7 +67,7 @@ class LabelServerConfig:
                 and self.objects_stamp_tolerance_s > 0.0):
             raise ValueError('parameter objects_stamp_tolerance_s: must be finite and > 0, got '
                              f'{self.objects_stamp_tolerance_s}')
-        for name in ('objects_history', 'max_waypoints'):
+        for name in ('objects_history', 'max_waypoints', 'max_batch'):
             if getattr(self, name) < 1:
                 raise ValueError(f'parameter {name}: must be >= 1, got {getattr(self, name)}')
 
@@ -72,9 +77,8 @@ _EGO_FIELDS = ('x', 'y', 'yaw', 'speed', 'acceleration', 'steering_angle', 'leng
 _AGENT_FIELDS = ('x', 'y', 'yaw', 'vx', 'vy', 'length', 'width', 'height')
 
 
-def request_error(request: LabelState.Request, max_waypoints: int, horizon_s: float) -> str:
-    """Why `request` cannot be labelled ('' if it can): the first bad field and its value."""
-    state = request.state
+def state_error(state) -> str:
+    """Why `state` (SceneState) cannot be labelled ('' if it can): the first bad field."""
     for name in _EGO_FIELDS:
         if not math.isfinite(getattr(state.ego, name)):
             return f'state.ego.{name}: not finite ({getattr(state.ego, name)})'
@@ -84,14 +88,24 @@ def request_error(request: LabelState.Request, max_waypoints: int, horizon_s: fl
         for name in _AGENT_FIELDS:
             if not math.isfinite(getattr(agent, name)):
                 return f'state.agents[{i}].{name}: not finite ({getattr(agent, name)})'
-    if len(request.waypoint_times) > max_waypoints:
-        return (f'waypoint_times: {len(request.waypoint_times)} times exceed the cap of '
-                f'{max_waypoints}')
+    return ''
+
+
+def times_error(waypoint_times, max_waypoints: int, horizon_s: float) -> str:
+    """Why these waypoint times cannot be labelled ('' if they can)."""
+    if len(waypoint_times) > max_waypoints:
+        return f'waypoint_times: {len(waypoint_times)} times exceed the cap of {max_waypoints}'
     try:
-        validate_times(np.asarray(request.waypoint_times, np.float64)[None, :], horizon_s)
+        validate_times(np.asarray(waypoint_times, np.float64)[None, :], horizon_s)
     except LabelRequestError as exc:
         return str(exc)
     return ''
+
+
+def request_error(request: LabelState.Request, max_waypoints: int, horizon_s: float) -> str:
+    """Why `request` cannot be labelled ('' if it can): the first bad field and its value."""
+    return state_error(request.state) or times_error(request.waypoint_times, max_waypoints,
+                                                     horizon_s)
 
 
 # The TrackedObject field each PerceivedAgents field comes from, for error messages.
@@ -178,6 +192,7 @@ class LabelServer(Node):
                              durability=DurabilityPolicy.VOLATILE)
             self.create_subscription(TrackedObjects, '~/input/objects', self._on_objects, qos)
         self.create_service(LabelState, '~/label_state', self._on_label)
+        self.create_service(LabelStates, '~/label_states', self._on_label_states)
         self.get_logger().info(
             f'labelling with {type(self.labeller).__name__} on '
             f'{self.resolve_service_name("~/label_state")}, other agents from '
@@ -209,45 +224,99 @@ class LabelServer(Node):
         return agents.propagated(offset_s)
 
     def _on_label(self, request: LabelState.Request, response: LabelState.Response):
-        response.plan.header.stamp = request.state.header.stamp
-        response.plan.header.frame_id = BASE_LINK
-        error = request_error(request, self.config.max_waypoints, self.labeller.max_horizon_s)
-        agents = None
-        if not error and self.config.agents_source == 'perception':
-            agents = self._perceived_at(request.state.header.stamp)
-            error = agents if isinstance(agents, str) else ''
+        label = self.label_batch([request.state], request.waypoint_times, request.allow_partial,
+                                 times_checked=False)[0]
+        for name in ('status', 'message', 'plan', 'valid', 'action'):
+            setattr(response, name, getattr(label, name))
+        return response
+
+    def _on_label_states(self, request: LabelStates.Request, response: LabelStates.Response):
+        error = ''
+        if len(request.states) > self.config.max_batch:
+            error = (f'states: {len(request.states)} states exceed the cap of '
+                     f'{self.config.max_batch} (parameter max_batch)')
+        error = error or times_error(request.waypoint_times, self.config.max_waypoints,
+                                     self.labeller.max_horizon_s)
         if error:
-            response.status, response.message = LabelState.Response.STATUS_INVALID_REQUEST, error
+            response.status, response.message = LabelStates.Response.STATUS_INVALID_REQUEST, error
             return response
-        ego = request.state.ego
-        times = np.asarray(request.waypoint_times, dtype=np.float64)[None, :]
-        states = StudentStates(
-            (request.state.scene_id,), np.array([request.state.step]),
-            np.array([[ego.x, ego.y, ego.yaw, ego.speed, ego.acceleration, ego.steering_angle]]),
-            None if agents is None else (agents,))
+        response.labels = self.label_batch(request.states, request.waypoint_times,
+                                           request.allow_partial, times_checked=True)
+        response.status = LabelStates.Response.STATUS_OK
+        return response
+
+    def label_batch(self, states, waypoint_times, allow_partial: bool,
+                    times_checked: bool) -> list[StateLabel]:
+        """One StateLabel per SceneState: the valid states labelled in one call of the core."""
+        labels = [StateLabel() for _ in states]
+        times_problem = '' if times_checked else times_error(
+            waypoint_times, self.config.max_waypoints, self.labeller.max_horizon_s)
+        chosen, agents = [], []
+        for i, (state, label) in enumerate(zip(states, labels)):
+            label.plan.header.stamp = state.header.stamp
+            label.plan.header.frame_id = BASE_LINK
+            error = state_error(state) or times_problem
+            perceived = None
+            if not error and self.config.agents_source == 'perception':
+                perceived = self._perceived_at(state.header.stamp)
+                error = perceived if isinstance(perceived, str) else ''
+            if error:
+                label.status, label.message = StateLabel.STATUS_INVALID_REQUEST, error
+            else:
+                chosen.append(i)
+                agents.append(perceived)
+        if not chosen:
+            return labels
+        times = np.asarray(waypoint_times, dtype=np.float64)
         try:
-            batch = self.labeller.label(states, times)
-        except UnknownSceneError as exc:
-            response.status, response.message = LabelState.Response.STATUS_UNKNOWN_SCENE, str(exc)
-            return response
+            batch = self._label([states[i] for i in chosen], times, agents)
+        except UnknownSceneError:
+            # One unknown scene refuses the whole call of the core: label state by state.
+            for i, perceived in zip(chosen, agents):
+                self._fill(labels[i], [states[i]], times, [perceived], allow_partial)
+            return labels
         except LabelRequestError as exc:
-            response.status, response.message = LabelState.Response.STATUS_INVALID_REQUEST, str(exc)
-            return response
-        if not batch.valid[0].all() and not request.allow_partial:
-            response.status = LabelState.Response.STATUS_INVALID_REQUEST
-            response.message = ('waypoint_times: the scene log ends before '
-                                f'{times[0][~batch.valid[0]][0]:.2f} s')
-            return response
-        response.plan.waypoints = [
-            Waypoint(t=float(t), x=float(x), y=float(y))
-            for t, (x, y) in zip(times[0], batch.waypoints[0])]
-        response.valid = [bool(v) for v in batch.valid[0]]
-        mean, std = batch.action_mean[0], batch.action_std[0]
-        response.action = ActionDistribution(
+            for i in chosen:
+                labels[i].status, labels[i].message = StateLabel.STATUS_INVALID_REQUEST, str(exc)
+            return labels
+        for row, i in enumerate(chosen):
+            self._write(labels[i], batch, row, times, allow_partial)
+        return labels
+
+    def _label(self, states, times: np.ndarray, agents):
+        ego = np.array([[s.ego.x, s.ego.y, s.ego.yaw, s.ego.speed, s.ego.acceleration,
+                         s.ego.steering_angle] for s in states])
+        student = StudentStates(tuple(s.scene_id for s in states),
+                                np.array([s.step for s in states]), ego,
+                                None if self.config.agents_source == 'scene' else tuple(agents))
+        return self.labeller.label(student, np.repeat(times[None, :], len(states), axis=0))
+
+    def _fill(self, label: StateLabel, states, times, agents, allow_partial: bool):
+        try:
+            batch = self._label(states, times, agents)
+        except UnknownSceneError as exc:
+            label.status, label.message = StateLabel.STATUS_UNKNOWN_SCENE, str(exc)
+            return
+        except LabelRequestError as exc:
+            label.status, label.message = StateLabel.STATUS_INVALID_REQUEST, str(exc)
+            return
+        self._write(label, batch, 0, times, allow_partial)
+
+    @staticmethod
+    def _write(label: StateLabel, batch, row: int, times: np.ndarray, allow_partial: bool):
+        valid = batch.valid[row]
+        if not valid.all() and not allow_partial:
+            label.status = StateLabel.STATUS_INVALID_REQUEST
+            label.message = f'waypoint_times: the scene log ends before {times[~valid][0]:.2f} s'
+            return
+        label.plan.waypoints = [Waypoint(t=float(t), x=float(x), y=float(y))
+                                for t, (x, y) in zip(times, batch.waypoints[row])]
+        label.valid = [bool(v) for v in valid]
+        mean, std = batch.action_mean[row], batch.action_std[row]
+        label.action = ActionDistribution(
             acceleration_mean=float(mean[0]), steering_mean=float(mean[1]),
             acceleration_std=float(std[0]), steering_std=float(std[1]))
-        response.status = LabelState.Response.STATUS_OK
-        return response
+        label.status = StateLabel.STATUS_OK
 
 
 def main(args=None):
