@@ -26,14 +26,16 @@ def _rollout(tag: float, n: int = 3, k: int = 8, latent: int = 4):
 def test_buffer_evicts_oldest_first_and_round_trips():
     buf = RolloutBuffer(capacity=3)
     for tag in range(5):
-        buf.add(_rollout(float(tag)))
+        buf.add(_rollout(float(tag)), {'episode': tag})
     assert len(buf) == 3 and buf.added == 5 and buf.states == 9
     assert [float(r['latent'][0, 0]) for r in buf.rollouts] == [2.0, 3.0, 4.0]
+    assert buf.tags == [{'episode': 2}, {'episode': 3}, {'episode': 4}]    # evicted together
     sample = buf.sample(64, np.random.default_rng(0))
     assert set(sample['latent'][:, 0].tolist()) <= {2.0, 3.0, 4.0}
     again = RolloutBuffer(1)
     again.load_state_dict(buf.state_dict())
     assert again.capacity == 3 and [float(r['latent'][0, 0]) for r in again.rollouts] == [2, 3, 4]
+    assert again.tags == buf.tags
     with pytest.raises(ValueError, match='lacks'):
         buf.add({'latent': torch.zeros(2, 4)})
 

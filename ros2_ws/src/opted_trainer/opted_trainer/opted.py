@@ -84,7 +84,8 @@ def recovery_targets(plan: np.ndarray, log: np.ndarray, times: np.ndarray, thres
 
 class RolloutBuffer:
     """FIFO of the most recent episodes (oldest evicted first), persisted atomically.
-    `rollouts` is read-only outside: it changes through `add` and `load_state_dict`."""
+    `rollouts` is read-only outside: it changes through `add` and `load_state_dict`; `tags[i]`
+    says where `rollouts[i]` came from (the graph's trainer: its worker group, scene, episode)."""
 
     FIELDS = ('latent', 'speed', 'accel', 'command', 'target', 'valid')
 
@@ -94,10 +95,12 @@ class RolloutBuffer:
         self.capacity = capacity
         self.FIELDS = tuple(fields) if fields is not None else type(self).FIELDS
         self.rollouts: list[dict[str, torch.Tensor]] = []
+        self.tags: list[dict] = []
         self.added = 0          # episodes ever added (ids of the kept ones: added - len .. added)
         self._states: dict[str, torch.Tensor] | None = None    # every field over all rollouts
 
-    def add(self, rollout: dict[str, torch.Tensor]):
+    def add(self, rollout: dict[str, torch.Tensor], tag: dict | None = None):
+        """tag: str / int / float values only (the buffer is saved with weights_only)."""
         missing = [f for f in self.FIELDS if f not in rollout]
         if missing:
             raise ValueError(f'RolloutBuffer.add: rollout lacks {missing}')
@@ -105,10 +108,12 @@ class RolloutBuffer:
         if any(len(rollout[f]) != n for f in self.FIELDS):
             raise ValueError('RolloutBuffer.add: fields of a rollout differ in length')
         self.rollouts.append({f: rollout[f] for f in self.FIELDS})
+        self.tags.append(dict(tag or {}))
         self._states = None
         self.added += 1
         if len(self.rollouts) > self.capacity:
             self.rollouts.pop(0)
+            self.tags.pop(0)
 
     def __len__(self) -> int:
         return len(self.rollouts)
@@ -126,12 +131,13 @@ class RolloutBuffer:
 
     def state_dict(self) -> dict:
         return {'capacity': self.capacity, 'added': self.added, 'fields': list(self.FIELDS),
-                'rollouts': self.rollouts}
+                'rollouts': self.rollouts, 'tags': self.tags}
 
     def load_state_dict(self, state: dict):
         self.capacity, self.added = int(state['capacity']), int(state['added'])
         self.FIELDS = tuple(state.get('fields', self.FIELDS))
         self.rollouts = [dict(r) for r in state['rollouts']]
+        self.tags = [dict(t) for t in state.get('tags', [{}] * len(self.rollouts))]
         self._states = None
 
 

@@ -8,8 +8,11 @@ command has not come within `resend_s` (wall time) is published again with the s
 message lost while the graph connects does not stall it; downstream nodes treat a repeated stamp
 as a repeat. The episode ends with the log (`EpisodeStatus.done`), or at `max_episode_steps`;
 infractions do not end it. `follow_log` puts the ego back on its logged state after every step
-(the states behaviour cloning trains at: `opted graph --train bc`). In process, `select_scene`
-switches to another ego-episode of the scene set for the next `start_episode`.
+(the states behaviour cloning trains at: `opted graph --train bc`). `scene_index`,
+`max_episode_steps` and `follow_log` may be set while the node runs (in process or through the
+parameter services, as `opted graph` drives a worker group in another process): a new
+`scene_index` stops the current episode and switches to that ego-episode of the scene set for
+the next `~/reset` (`start_episode`).
 
 Outputs per state (QoS reliable, volatile, depth 10: lockstep must not drop a step), all stamped
 with the state's sim time:
@@ -40,9 +43,9 @@ from nav_msgs.msg import Odometry
 from opted_interfaces.msg import (
     ControlCommand, EpisodeStatus, NavigationCommand, SceneState, SteeringReport,
 )
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock as RosClock, ClockType
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
@@ -165,6 +168,7 @@ class SimNode(Node):
             self.create_timer(self.settings.resend_s / 2.0, self._resend_if_stalled)
         self._autostart = self.create_timer(0.05, self._try_autostart) \
             if self.settings.autostart else None
+        self.add_on_set_parameters_callback(self._on_parameters)
         self.get_logger().info(
             f'{self.bank.scene_ids[0]}: {int(self.bank.num_steps[0])} steps, cameras '
             f'{[c.name for c in self.cameras]}, {self.settings.mode}, waiting to '
@@ -178,15 +182,25 @@ class SimNode(Node):
         self.sim = Simulator(self.bank, 1, self.sim_config)
         self.renderer = Rasterizer([self.scene])
 
-    def select_scene(self, index: int) -> None:
-        """Drive ego-episode `index` of the scene set from the next `start_episode` on (in
-        process: `opted graph --train` walks its scenes so); the current episode stops."""
-        if not 0 <= index < len(self.scenes):
-            raise ValueError(f'scene_index: {index} outside the {len(self.scenes)} scenes')
-        self.pause()
-        if index != self.scene_index:
-            self._load_scene(index)
-        self.set_parameters([Parameter('scene_index', value=index)])
+    def _on_parameters(self, params) -> SetParametersResult:
+        """The episode settings that may change while the node runs (checked, then applied)."""
+        for p in params:
+            if p.name == 'scene_index' and not 0 <= p.value < len(self.scenes):
+                return SetParametersResult(successful=False, reason=(
+                    f'scene_index: {p.value} outside the {len(self.scenes)} scenes'))
+            if p.name == 'max_episode_steps' and p.value < 0:
+                return SetParametersResult(successful=False,
+                                           reason='max_episode_steps: must be >= 0')
+        for p in params:
+            if p.name == 'scene_index':
+                self.pause()
+                if p.value != self.scene_index:
+                    self._load_scene(p.value)
+            elif p.name == 'max_episode_steps':
+                self.max_episode_steps = p.value
+            elif p.name == 'follow_log':
+                self.follow_log = p.value
+        return SetParametersResult(successful=True)
 
     def start_episode(self) -> None:
         """Reset to the log's first state and publish it (step 0)."""

@@ -15,7 +15,19 @@ teacher's label service, which the trainer calls itself) and drives `--episodes`
 `--scenes` one after the other (the simulator switches scenes between episodes), the decoder
 updated and reloaded by the student between episodes; `--eval-scenes` are scored closed loop
 before and after with the trainer in eval mode (the same metrics as one graph episode, over the
-set). The run folder gets args.json, student.pt, log.csv (a row per episode), eval.json.
+set). The run folder gets args.json, student.pt, log.csv (a row per episode), eval.json and
+checkpoint.pt (the trainer's state after every episode): re-running with the same --run-dir and
+settings resumes from the next episode (a larger --episodes goes on; other settings are refused,
+naming the one that differs; a 'before' already in eval.json is not scored again).
+
+`--groups N` runs N rollout worker groups (WorkerGroup: simulator, student and controller in
+the namespaces /group0 .. /group<N-1>, each on its own topics and its own /<group>/clock) on the
+one executor, feeding the one teacher and trainer: group k drives episodes k, k + N, ... of the
+schedule, the groups drive at the same time, and every group's student reloads every update.
+`--remote-group NAME` says a group's nodes run in another process, `opted graph --worker-group
+NAME` (this machine or another on the ROS domain), which this graph drives over ROS: the
+simulator's parameter services set the episode (scene_index, max_episode_steps, follow_log) and
+its `~/reset` starts it.
 """
 from __future__ import annotations
 
@@ -39,17 +51,20 @@ from rclpy.signals import SignalHandlerOptions
 from opted_sim import metrics
 from opted_sim.closed_loop import evaluate
 from opted_sim.paths import repo_root
+from opted_sim.ros import network
+from opted_sim.run_folder import pin_settings
 from opted_sim.ros.controller_node import ControllerNode
 from opted_sim.ros.sim_node import SimNode
 from opted_sim.ros.sync import LOCKSTEP_QOS
 from opted_sim.scenes.model import Scene
 from opted_sim.scenes.sources import load_scene_set
+from opted_sim.simulator import SimConfig
 from opted_student.models import load_student
 from opted_student.ros.student_node import DEFAULT_CHECKPOINT, StudentNode
 from opted_trainer.episode import Recording, driven_of
 from opted_trainer.opted import METHODS, OptedConfig, episode_schedule
 from opted_trainer.ros.recorder import DEFAULT_TOPICS, INTERRUPTS, BagRecorder, image_topics
-from opted_trainer.ros.trainer_node import TrainerNode
+from opted_trainer.ros.trainer_node import TrainerNode, check_groups, group_topic
 
 SIM_TO_STUDENT = ('odometry', 'acceleration', 'navigation_command')
 REPO = repo_root()
@@ -58,6 +73,11 @@ DEFAULT_TEACHER = REPO / 'checkpoints' / 'teacher-attention' / 'teacher.pt'
 TRAINER_TOPICS = ('/trainer/output/episode', '/trainer/output/decoder_weights',
                   '/student/output/decoder_weights_loaded')
 SIM_TO_CONTROLLER = ('odometry', 'acceleration', 'steering')
+SIM_TIME = [Parameter('use_sim_time', value=True)]
+# The trainer's inputs per worker group and what feeds them inside the group.
+TRAINER_INPUTS = {'sample': 'student/output/sample', 'scene_state': 'sim/output/scene_state',
+                  'episode_status': 'sim/output/episode_status',
+                  'decoder_weights_loaded': 'student/output/decoder_weights_loaded'}
 
 
 def remap(pairs: list[tuple[str, str]]) -> list[str]:
@@ -68,23 +88,149 @@ def remap(pairs: list[tuple[str, str]]) -> list[str]:
     return args
 
 
+def in_group(group: str, name: str) -> str:
+    """The absolute name of `name` inside worker group `group` ('': the root namespace)."""
+    return f'/{group}/{name}' if group else f'/{name}'
+
+
+def group_clock(group: str) -> list[tuple[str, str]]:
+    """A named group's nodes keep to its own sim time: /clock is `/<group>/clock` for them."""
+    return [('/clock', 'clock')] if group else []
+
+
+def group_names(count: int) -> tuple[str, ...]:
+    """`opted graph --groups N`: one group in the root namespace, or group0 .. group<N-1>."""
+    return ('',) if count == 1 else tuple(f'group{i}' for i in range(count))
+
+
+class WorkerGroup:
+    """One rollout worker group: the simulator, the camera student and the MPC controller in
+    namespace `name` ('': the root namespace, the names of the single group). The group's topics
+    stay inside it (relative remaps, and its own `<name>/clock`); towards the trainer its student
+    reloads from `/trainer/output/decoder_weights`, and with RoaD its controller tracks
+    `/trainer/output/<name>/plan`. `opted graph --worker-group NAME` runs one in a process of
+    its own; DrivingGraph builds the local ones on its executor."""
+
+    def __init__(self, name: str, checkpoint: str | Path, scenes: str | Sequence[Scene],
+                 scene_index: int = 0, context=None, sim_parameters: Sequence[Parameter] = (),
+                 method: str | None = None):
+        """scenes: a scene set or the scenes themselves (a group driven by a graph elsewhere
+        must hold the graph's list: scene_index counts in it); method: the trainer's (None: no
+        trainer)."""
+        self.name = name
+        self.camera = load_student(checkpoint)[0].config.camera
+        given = None if isinstance(scenes, str) else list(scenes)
+        self.nodes: list[Node] = []
+        clock = group_clock(name)
+        try:
+            self.sim = SimNode(cameras=[self.camera], scenes=given, context=context,
+                               namespace=name, parameter_overrides=[
+                Parameter('scenes', value=scenes if given is None else 'given in process'),
+                Parameter('scene_index', value=scene_index),
+                Parameter('autostart', value=False)] + list(sim_parameters),
+                cli_args=remap([('~/input/control', 'controller/output/control')] + clock))
+            self.nodes.append(self.sim)
+            image = f'{self.camera.name}/image'
+            self.student = StudentNode(context=context, namespace=name,
+                                       parameter_overrides=SIM_TIME + [
+                Parameter('checkpoint', value=str(checkpoint))], cli_args=remap(
+                [(f'~/input/{t}', f'sim/output/{t}') for t in (image,) + SIM_TO_STUDENT]
+                + ([('~/input/decoder_weights', '/trainer/output/decoder_weights')]
+                   if method is not None else []) + clock))
+            self.nodes.append(self.student)
+            # RoaD executes its recovery: the controller tracks the trainer's plan.
+            plan_source = f'/trainer/output/{group_topic(name, "plan")}' if method == 'road' \
+                else 'student/output/plan'
+            self.controller = ControllerNode(context=context, namespace=name,
+                                             parameter_overrides=SIM_TIME, cli_args=remap(
+                [(f'~/input/{t}', f'sim/output/{t}') for t in SIM_TO_CONTROLLER]
+                + [('~/input/plan', plan_source)] + clock))
+            self.nodes.append(self.controller)
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self):
+        for node in self.nodes:
+            node.destroy_node()
+
+
 class EpisodeRecorder(Node):
-    """Fills a Recording from the simulator's state and status and the student's plan
+    """Fills a Recording from a worker group's simulator state and status and its student's plan
     (`restart`: a new Recording for the next episode)."""
 
-    def __init__(self, **kwargs):
-        super().__init__('graph_recorder', **kwargs)
+    def __init__(self, group: str = '', **kwargs):
+        super().__init__('graph_recorder', namespace=group,
+                         cli_args=remap(group_clock(group)), **kwargs)
         self.recording = Recording()
-        self.create_subscription(SceneState, '/sim/output/scene_state',
-                                 lambda m: self.recording.add_scene_state(m), LOCKSTEP_QOS)
-        self.create_subscription(EpisodeStatus, '/sim/output/episode_status',
-                                 lambda m: self.recording.add_episode_status(m), LOCKSTEP_QOS)
-        self.create_subscription(WaypointPlan, '/student/output/plan',
-                                 lambda m: self.recording.add_plan(m), LOCKSTEP_QOS)
+        self.inputs = [
+            self.create_subscription(SceneState, 'sim/output/scene_state',
+                                     lambda m: self.recording.add_scene_state(m), LOCKSTEP_QOS),
+            self.create_subscription(EpisodeStatus, 'sim/output/episode_status',
+                                     lambda m: self.recording.add_episode_status(m),
+                                     LOCKSTEP_QOS),
+            self.create_subscription(WaypointPlan, 'student/output/plan',
+                                     lambda m: self.recording.add_plan(m), LOCKSTEP_QOS)]
 
     def restart(self) -> Recording:
         self.recording = Recording()
         return self.recording
+
+
+class GroupDriver:
+    """How the graph drives one worker group's episodes: its recorder and its simulator's episode
+    settings and start, in process (`local`: the group's nodes are on the graph's executor) or
+    over ROS (the parameter services and `~/reset` of `<name>/sim`, for a group in another
+    process: `opted graph --worker-group NAME`)."""
+
+    def __init__(self, name: str, local: WorkerGroup | None, context=None):
+        from rclpy.parameter_client import AsyncParameterClient
+        from std_srvs.srv import Trigger
+        self.name, self.local = name, local
+        self.recorder = EpisodeRecorder(name, context=context, parameter_overrides=SIM_TIME)
+        if local is None:
+            self.parameters = AsyncParameterClient(self.recorder, in_group(name, 'sim'))
+            self.reset = self.recorder.create_client(Trigger, in_group(name, 'sim/reset'))
+
+    def remote_ready(self, trainer: TrainerNode | None) -> bool:
+        """A group in another process: its simulator's services, and its topics to the recorder
+        and (with a trainer) from the trainer's inputs, are there (the group's own links are
+        its process's; a state lost while they connect is published again after resend_s)."""
+        inputs = list(self.recorder.inputs)
+        if trainer is not None:
+            ours = {in_group(self.name, source) for source in TRAINER_INPUTS.values()}
+            inputs += [s for s in trainer.subscriptions if s.topic_name in ours]
+        graph = self.recorder
+        road = trainer is not None and trainer.config.method == 'road'   # tracks the trainer's
+        return self.parameters.services_are_ready() and self.reset.service_is_ready() and \
+            all(s.get_publisher_count() >= 1 for s in inputs) and \
+            graph.count_publishers(in_group(self.name, 'controller/output/control')) >= 1 and \
+            graph.count_subscribers(in_group(self.name, 'student/output/plan')) >= 2 - road
+
+    def start(self, spin_until, settings: list[Parameter], stop_at_step: int | None = None
+              ) -> Recording:
+        """Apply the episode settings (scene_index, max_episode_steps, follow_log) and publish
+        step 0; returns the episode's (new) recording."""
+        recording = self.recorder.restart()
+        if self.local is not None:
+            sim = self.local.sim
+            sim.stop_at_step = stop_at_step              # the simulator stops there by itself
+            for result in sim.set_parameters(settings):
+                if not result.successful:
+                    raise ValueError(f'{self.name or "sim"}: {result.reason}')
+            sim.start_episode()
+            return recording
+        where = in_group(self.name, 'sim')
+        answer = self.parameters.set_parameters_atomically(settings)
+        if not spin_until(answer.done, 10.0):
+            raise RuntimeError(f'{where} did not answer the episode settings within 10 s')
+        if not answer.result().result.successful:
+            raise ValueError(f'{where}: {answer.result().result.reason}')
+        from std_srvs.srv import Trigger
+        started = self.reset.call_async(Trigger.Request())
+        if not spin_until(started.done, 10.0):
+            raise RuntimeError(f'{where}/reset did not answer within 10 s')
+        return recording
 
 
 class DrivingGraph:
@@ -93,14 +239,20 @@ class DrivingGraph:
     With `trainer` (an OptedConfig) the trainer node joins (trainer_node.py): `drive` runs one
     episode of any scene of the set with the trainer in `train` or `eval` mode and returns once
     the trainer has finished it (labels in, update done, weights loaded by the student);
-    `evaluate_scenes` scores scenes closed loop with the trainer in eval mode."""
+    `evaluate_scenes` scores scenes closed loop with the trainer in eval mode.
+
+    `groups`: the rollout worker groups (WorkerGroup) feeding the one teacher and trainer, by
+    namespace: ('',) the single group with the root names; `remote_groups` among them run in
+    other processes (`opted graph --worker-group NAME`, this graph drives them over ROS).
+    `drive_groups` runs one episode on each of several groups at once."""
 
     def __init__(self, checkpoint: str | Path, scenes: str | Sequence[Scene] = 'womd:test',
                  scene_index: int = 0, teacher=None, context=None,
                  bag: str | Path | None = None, bag_topics: Sequence[str] | None = None,
                  sim_parameters: Sequence[Parameter] = (), trainer: OptedConfig | None = None,
                  run_dir: str | Path | None = None,
-                 trainer_parameters: Sequence[Parameter] = ()):
+                 trainer_parameters: Sequence[Parameter] = (), groups: Sequence[str] = ('',),
+                 remote_groups: Sequence[str] = ()):
         """scenes: a scene set (scenes/sources.py) or the scenes themselves; teacher: a teacher
         checkpoint (Lambda) or a Labeller (labeller.py) for the label service; bag: record into
         this folder (recorder.py; bag_topics: its topics, default DEFAULT_TOPICS);
@@ -110,44 +262,44 @@ class DrivingGraph:
         self.nodes: list[Node] = []
         try:
             self._build(checkpoint, scenes, scene_index, teacher, context, bag, bag_topics,
-                        sim_parameters, trainer, run_dir, trainer_parameters)
+                        sim_parameters, trainer, run_dir, trainer_parameters,
+                        check_groups(groups), tuple(remote_groups))
         except BaseException:
             for node in self.nodes:            # a bag folder already created gets closed
                 node.destroy_node()
             raise
 
     def _build(self, checkpoint, scenes, scene_index, teacher, context, bag, bag_topics,
-               sim_parameters, trainer, run_dir, trainer_parameters):
-        camera = load_student(checkpoint)[0].config.camera
-        self.camera = camera
+               sim_parameters, trainer, run_dir, trainer_parameters, groups, remote):
+        if not set(remote) <= set(groups):
+            raise ValueError(f'remote_groups: {list(remote)} are not all among {list(groups)}')
+        if (len(groups) > 1 or remote) and trainer is None:
+            raise ValueError('worker groups feed a trainer: DrivingGraph(trainer=...)')
+        if bag is not None and groups != ('',):
+            raise ValueError('a bag records the single group (groups [\'\'])')
+        self.camera = load_student(checkpoint)[0].config.camera
         self.checkpoint = Path(checkpoint)
-        sim_time = [Parameter('use_sim_time', value=True)]
         given = None if isinstance(scenes, str) else list(scenes)
-        if trainer is not None and given is None:
+        if given is None and (trainer is not None or remote):
             given = load_scene_set(scenes)         # the trainer and the teacher need them too
-        road = trainer is not None and trainer.method == 'road'
-        self.sim = SimNode(cameras=[camera], scenes=given, context=context, parameter_overrides=[
-            Parameter('scenes', value=scenes if isinstance(scenes, str) else 'given in process'),
-            Parameter('scene_index', value=scene_index),
-            Parameter('autostart', value=False)] + list(sim_parameters),
-            cli_args=remap([('/sim/input/control', '/controller/output/control')]))
-        self.nodes.append(self.sim)
-        image = f'{camera.name}/image'
-        self.student = StudentNode(context=context, parameter_overrides=sim_time + [
-            Parameter('checkpoint', value=str(checkpoint))], cli_args=remap(
-            [(f'/student/input/{t}', f'/sim/output/{t}') for t in (image,) + SIM_TO_STUDENT]
-            + ([('/student/input/decoder_weights', '/trainer/output/decoder_weights')]
-               if trainer is not None else [])))
-        # RoaD executes its recovery: the controller tracks the trainer's plan.
-        plan_source = '/trainer/output/plan' if road else '/student/output/plan'
-        self.controller = ControllerNode(context=context, parameter_overrides=sim_time,
-                                         cli_args=remap(
-            [(f'/controller/input/{t}', f'/sim/output/{t}') for t in SIM_TO_CONTROLLER]
-            + [('/controller/input/plan', plan_source)]))
-        self.nodes.append(self.student)
-        self.nodes.append(self.controller)
-        self.recorder = EpisodeRecorder(context=context, parameter_overrides=sim_time)
-        self.nodes.append(self.recorder)
+        method = trainer.method if trainer is not None else None
+        self.workers: list[WorkerGroup] = []
+        for name in groups:
+            if name not in remote:
+                self.workers.append(WorkerGroup(name, checkpoint, given or scenes, scene_index,
+                                                context, sim_parameters, method))
+                self.nodes += self.workers[-1].nodes
+        local = {w.name: w for w in self.workers}
+        self.groups = [GroupDriver(name, local.get(name), context) for name in groups]
+        self.nodes += [g.recorder for g in self.groups]
+        first = self.workers[0] if self.workers else None
+        # the first local group's nodes, by the names of the single group
+        self.sim = first.sim if first else None
+        self.student = first.student if first else None
+        self.controller = first.controller if first else None
+        self.recorder = self.groups[0].recorder
+        self.scenes = given if given is not None else self.sim.scenes
+        self.sim_config = self.sim.sim_config if first else SimConfig()
         self.labels = None
         self.teacher = None
         self.trainer = None
@@ -157,17 +309,15 @@ class DrivingGraph:
                     raise ValueError("the 'opted' trainer needs a teacher (its label service)")
                 self.teacher = self._label_server(teacher, context, given)
                 self.nodes.append(self.teacher)
+            inputs = [(f'/trainer/input/{group_topic(g, t)}', in_group(g, source))
+                      for g in groups for t, source in TRAINER_INPUTS.items()]
             self.trainer = TrainerNode(
                 scenes=given, opted=trainer, context=context, parameter_overrides=[
                     Parameter('checkpoint', value=str(checkpoint)),
                     Parameter('run_dir', value=str(run_dir) if run_dir is not None else ''),
-                    Parameter('mode', value='train' if run_dir is not None else 'eval')]
-                + list(trainer_parameters),
-                cli_args=remap([('/trainer/input/sample', '/student/output/sample'),
-                                ('/trainer/input/scene_state', '/sim/output/scene_state'),
-                                ('/trainer/input/episode_status', '/sim/output/episode_status'),
-                                ('/trainer/input/decoder_weights_loaded',
-                                 '/student/output/decoder_weights_loaded')]))
+                    Parameter('mode', value='train' if run_dir is not None else 'eval'),
+                    Parameter('groups', value=list(groups))]
+                + list(trainer_parameters), cli_args=remap(inputs))
             self.nodes.append(self.trainer)
         elif teacher is not None:
             self.nodes += self._teacher_nodes(teacher, context)
@@ -179,7 +329,7 @@ class DrivingGraph:
                 'opted.scene_index': str(scene_index),
                 'opted.scene_id': self.sim.bank.scene_ids[0],
                 'opted.checkpoint': str(checkpoint),
-                'opted.camera': json.dumps(dataclasses.asdict(camera)),
+                'opted.camera': json.dumps(dataclasses.asdict(self.camera)),
                 'opted.sim_config': json.dumps(dataclasses.asdict(sim_config)),
                 'opted.mode': self.sim.settings.mode,
             })
@@ -214,21 +364,36 @@ class DrivingGraph:
         return [LabelServer(labeller, context=context), self.labels]
 
     def _connected(self) -> bool:
-        sim, trainer = self.sim, self.trainer
+        trainer = self.trainer
+        if trainer is not None:
+            if trainer.client is not None and not trainer.client.service_is_ready():
+                return False
+            weights = trainer.weights_pub
+            students = len(self.groups) + (self.bag is not None
+                                           and weights.topic_name in self.bag.topics)
+            if weights.get_subscription_count() < students:
+                return False                       # every group's student (and the bag)
+        if not all(self._worker_connected(w) for w in self.workers):
+            return False
+        if not all(g.remote_ready(trainer) for g in self.groups if g.local is None):
+            return False
+        if self.bag is not None and not self.bag.ready():
+            return False
+        return self.labels is None or self.labels.client.service_is_ready()
+
+    def _worker_connected(self, worker: WorkerGroup) -> bool:
+        sim, student, trainer = worker.sim, worker.student, self.trainer
         road = trainer is not None and trainer.config.method == 'road'
         need = [(sim.control_sub, 1, sim.count_publishers), (sim.odom_pub, 2, None),
                 (sim.accel_pub, 2, None), (sim.steer_pub, 1, None), (sim.command_pub, 1, None),
                 (sim.state_pub, 1 + bool(self.labels) + bool(trainer), None),
                 (sim.status_pub, 1 + bool(trainer), None),
-                (self.student.plan_pub, 1 if road else 2, None),
-                (self.controller.command_pub, 1, None)] + [
+                (student.plan_pub, 1 if road else 2, None),
+                (worker.controller.command_pub, 1, None)] + [
                 (p, 1, None) for p in sim.image_pubs]
         if trainer is not None:
-            need += [(self.student.sample_pub, 1, None), (self.student.loaded_pub, 1, None),
-                     (trainer.weights_pub, 1, None)] + ([(trainer.plan_pub, 1, None)]
-                                                        if road else [])
-            if trainer.client is not None and not trainer.client.service_is_ready():
-                return False
+            need += [(student.sample_pub, 1, None), (student.loaded_pub, 1, None)] + (
+                [(trainer.groups[worker.name].plan_pub, 1, None)] if road else [])
         recorded = set(self.bag.topics) if self.bag is not None else set()
         for entity, count, counter in need:
             if counter is None and entity.topic_name in recorded:
@@ -236,9 +401,7 @@ class DrivingGraph:
             have = counter(entity.topic_name) if counter else entity.get_subscription_count()
             if have < count:
                 return False
-        if self.bag is not None and not self.bag.ready():
-            return False
-        return self.labels is None or self.labels.client.service_is_ready()
+        return True
 
     def _spin_once(self, timeout_s: float) -> None:
         """One executor turn with Ctrl-C / SIGTERM held until it returns: a KeyboardInterrupt
@@ -261,67 +424,111 @@ class DrivingGraph:
         watch: called between spins with the recording so far (tests inject faults here).
         With the trainer, return once it has finished the episode (all labels in, the update
         done and its weights loaded by the student), within trainer_wait_s."""
+        return self._run({self.groups[0].name: []}, max_steps, stall_s, watch,
+                         trainer_wait_s)[self.groups[0].name]
+
+    def _run(self, episodes: dict[str, list[Parameter]], max_steps: int | None = None,
+             stall_s: float = 60.0, watch: Callable[[Recording], None] | None = None,
+             trainer_wait_s: float = 300.0) -> dict[str, Recording]:
+        """One episode on each named group with these simulator settings, at once."""
         if not self._spin_until(self._connected, 30.0):
             raise RuntimeError('the driving graph did not connect within 30 s')
-        self.sim.stop_at_step = max_steps              # the simulator stops there by itself
-        finished = self.trainer.episodes_finished if self.trainer is not None else 0
-        self.sim.start_episode()
-        recording = self.recorder.recording
-        last, progress = -1, time.monotonic()
-        while not recording.done and (max_steps is None or recording.steps <= max_steps):
-            self._spin_once(0.05)
-            if watch is not None:
-                watch(recording)
-            if recording.steps != last:
-                last, progress = recording.steps, time.monotonic()
-            elif time.monotonic() - progress > stall_s:
-                raise RuntimeError(f'lockstep stalled at step {last - 1} for {stall_s} s')
-        self.sim.pause()                       # no step while the last messages drain
-        if self.labels is not None:
-            self._spin_until(lambda: len(self.labels.answers) >= recording.steps, 60.0)
-        if self.trainer is not None and recording.done:
-            trainer = self.trainer
+        trainer = self.trainer
+        if trainer is not None and trainer.iteration and not trainer.weights_published:
+            # resumed: the students start from the checkpoint, the trainer from its last update
+            trainer.publish_weights()
+            if not self._spin_until(lambda: not trainer.weights_pending, 30.0):
+                raise RuntimeError('the students did not load the resumed decoder within 30 s')
+        finished = trainer.episodes_finished if trainer is not None else 0
+        drivers = {g.name: g for g in self.groups}
+        recordings = {name: drivers[name].start(self._spin_until, settings, max_steps)
+                      for name, settings in episodes.items()}
 
-            def finished_episode():
+        def done(recording):
+            return recording.done or (max_steps is not None and recording.steps > max_steps)
+        progress = {name: (-1, time.monotonic()) for name in recordings}
+        while not all(done(r) for r in recordings.values()):
+            self._spin_once(0.05)
+            for name, recording in recordings.items():
                 if watch is not None:
                     watch(recording)
-                return trainer.episodes_finished > finished and trainer.idle
-            if not self._spin_until(finished_episode, trainer_wait_s):
+                last, since = progress[name]
+                if recording.steps != last:
+                    progress[name] = recording.steps, time.monotonic()
+                elif not done(recording) and time.monotonic() - since > stall_s:
+                    raise RuntimeError(f'lockstep stalled at step {last - 1} for {stall_s} s'
+                                       + (f' in group {name}' if name else ''))
+        for name in recordings:
+            if drivers[name].local is not None:
+                drivers[name].local.sim.pause()    # no step while the last messages drain
+        recording = recordings[self.groups[0].name] if len(recordings) == 1 else None
+        if self.labels is not None:
+            self._spin_until(lambda: len(self.labels.answers) >= recording.steps, 60.0)
+        ended = [r for r in recordings.values() if r.done]
+        if trainer is not None and ended:
+
+            def finished_episodes():
+                if watch is not None:
+                    for r in recordings.values():
+                        watch(r)
+                return trainer.episodes_finished >= finished + len(ended) and trainer.idle
+            if not self._spin_until(finished_episodes, trainer_wait_s):
                 raise RuntimeError(
-                    f'the trainer did not finish the episode within {trainer_wait_s} s '
+                    f'the trainer did not finish the episodes within {trainer_wait_s} s '
                     f'({len(trainer.labels)} labels outstanding, weights '
                     f'{"not yet loaded" if trainer.weights_pending else "loaded"})')
-            # the student's plan of the last state, before the next episode's recording
-            self._spin_until(lambda: recording.steps - 1 in recording.plans, 2.0)
+            # the students' plans of the last states, before the next episodes' recordings
+            self._spin_until(lambda: all(r.steps - 1 in r.plans for r in ended), 2.0)
         self.drain()
-        return recording
+        return recordings
 
     def drive(self, scene_index: int, mode: str = 'train', max_steps: int | None = None,
               watch: Callable[[Recording], None] | None = None) -> Recording:
         """One episode of scene `scene_index` with the trainer in `mode` (train / eval); with
-        max_steps the episode is done at that step (the trainer learns from it all the same)."""
+        max_steps the episode is done at that step (the trainer learns from it all the same).
+        With several groups the first one drives it."""
+        name = self.groups[0].name
+        return self.drive_groups({name: scene_index}, mode, max_steps, watch)[name]
+
+    def drive_groups(self, scene_indices: dict[str, int], mode: str = 'train',
+                     max_steps: int | None = None,
+                     watch: Callable[[Recording], None] | None = None) -> dict[str, Recording]:
+        """One episode on each of these groups at once ({group: scene index}), as `drive`; the
+        trainer learns from them as they end (an update after an episode of one group reloads
+        the students of the others between two of their steps). Returns {group: Recording}."""
         if self.trainer is None:
             raise RuntimeError('drive: the graph has no trainer (DrivingGraph(trainer=...))')
         if self.trainer.mode != mode:
             self.trainer.set_parameters([Parameter('mode', value=mode)])
             if self.trainer.mode != mode:
                 raise ValueError(f"drive: the trainer refused mode '{mode}'")
-        self.sim.select_scene(scene_index)
-        self.sim.max_episode_steps = max_steps or 0
         # BC learns at the logged states: the simulator puts the ego back on its log.
-        self.sim.follow_log = mode == 'train' and self.trainer.config.method == 'bc'
-        self.recorder.restart()
-        return self.run(None, watch=watch)
+        follow_log = mode == 'train' and self.trainer.config.method == 'bc'
+        recordings = self._run({name: [Parameter('scene_index', value=int(index)),
+                                       Parameter('max_episode_steps', value=max_steps or 0),
+                                       Parameter('follow_log', value=follow_log)]
+                                for name, index in scene_indices.items()}, watch=watch)
+        for name, index in scene_indices.items():
+            first, wanted = recordings[name].states.get(0), self.scenes[index].scene_id
+            if first is not None and first.scene_id != wanted:   # a group with other scenes
+                raise RuntimeError(f'group {name} drove {first.scene_id} as scene {index}, not '
+                                   f'{wanted}: start it with the same --scenes, --eval-scenes')
+        return recordings
 
     def evaluate_scenes(self, indices: Sequence[int], max_steps: int | None = None) -> dict:
         """Closed-loop metrics of the student over these scenes of the set (the trainer in eval
         mode: no update), as `opted graph` scores one episode, plus the trainer's mean loss of
-        the student's decoder on their labels."""
+        the student's decoder on their labels. With several groups they drive them together."""
         from opted_sim.bank import pack_scenes
-        recordings = [self.drive(i, 'eval', max_steps) for i in indices]
-        bank = pack_scenes([self.sim.scenes[i] for i in indices])
-        driven = driven_of(recordings, bank, self.sim.sim.vehicle,
-                           self.sim.sim.config.warmup_steps)
+        names = [g.name for g in self.groups]
+        recordings = []
+        for first in range(0, len(indices), len(names)):
+            chunk = dict(zip(names, indices[first:first + len(names)]))
+            got = self.drive_groups(chunk, 'eval', max_steps)
+            recordings += [got[name] for name in chunk]
+        bank = pack_scenes([self.scenes[i] for i in indices])
+        driven = driven_of(recordings, bank, self.sim_config.vehicle,
+                           self.sim_config.warmup_steps)
         result = evaluate(driven)
         episodes = self.trainer.history[-len(indices):]
         result['label_loss'] = float(np.mean([e['loss'] for e in episodes]))
@@ -360,16 +567,18 @@ def label_summary(recording: Recording, answers: dict) -> str:
     return text
 
 
-def run_interruptibly(build: Callable[[], 'DrivingGraph'], body: Callable[['DrivingGraph'], None]
+def run_interruptibly(build: Callable[[], 'DrivingGraph'], body: Callable[['DrivingGraph'], None],
+                      net: network.NetworkConfig = network.NetworkConfig()
                       ) -> tuple['DrivingGraph | None', bool]:
-    """rclpy up, build the graph, run body(graph), then close the graph and shut rclpy down.
+    """rclpy up (DDS discovery as `net` says), build the graph, run body(graph), then close the
+    graph and shut rclpy down.
 
     Ctrl-C and SIGTERM interrupt the run where it is (rclpy's own handlers would shut the context
     down under the executor, which then fails on its next call instead of stopping), but never
     inside a bag write: the bag is closed with its summary either way. Returns (graph, whether
     interrupted); graph is None, having said so, when interrupted while it was being built.
     """
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    network.init(net, signal_handler_options=SignalHandlerOptions.NO)
     previous = INTERRUPTS.install()
     graph, interrupted = None, False
     try:
@@ -420,6 +629,17 @@ def main(argv=None) -> int:
                             'eval.json, args.json')
     train.add_argument('--label-timeout', type=float, default=5.0,
                        help='s before an unanswered label call is sent again')
+    train.add_argument('--groups', type=int, default=1,
+                       help='rollout worker groups (simulator, student, controller) feeding the '
+                            'one teacher and trainer, in namespaces /group0 .. /group<N-1> '
+                            '(1: the root namespace); group i drives episodes i, i + N, ...')
+    train.add_argument('--remote-group', action='append', default=[], metavar='NAME',
+                       help="this group's nodes run in another process (`opted graph "
+                            "--worker-group NAME`), driven from here over ROS (repeatable)")
+    train.add_argument('--worker-group', default=None, metavar='NAME',
+                       help="start only this group's nodes and serve the graph that drives it "
+                            '(give the run\'s --train, --checkpoint, --scenes, --eval-scenes)')
+    network.add_arguments(parser)
     defaults = OptedConfig()
     for name in TRAIN_FLAGS:
         f = next(x for x in dataclasses.fields(OptedConfig) if x.name == name)
@@ -427,6 +647,7 @@ def main(argv=None) -> int:
         train.add_argument('--' + name.replace('_', '-'), type=type(default), default=default,
                            help=f.metadata.get('doc'))
     args = parser.parse_args(argv)
+    args.network = network.from_arguments(args)
     if not args.checkpoint.is_file():
         raise SystemExit(f'opted graph: no student checkpoint at {args.checkpoint} '
                          '(train one with `opted pretrain-student`, or pass --checkpoint)')
@@ -438,12 +659,14 @@ def main(argv=None) -> int:
         bag_topics = list(dict.fromkeys(list(DEFAULT_TOPICS) + (
             list(image_topics([camera])) if args.bag_images else []) + args.bag_topic))
     torch.set_num_threads(args.threads)
+    if args.worker_group is not None:
+        return worker_main(args)
     if args.train is not None:
         return train_main(args, bag_topics)
     graph, interrupted = run_interruptibly(
         lambda: DrivingGraph(args.checkpoint, args.scenes, args.scene_index, args.teacher,
                              bag=args.bag, bag_topics=bag_topics),
-        lambda graph: graph.run(args.steps))
+        lambda graph: graph.run(args.steps), args.network)
     if graph is None:
         return 0
     recording = graph.recorder.recording
@@ -480,12 +703,19 @@ GRAPH_DEFAULTS = {'scenes_per_iteration': 1}
 
 
 def train_main(args, bag_topics) -> int:
-    """`opted graph --train`: episodes over the scenes with the trainer in the loop."""
+    """`opted graph --train`: episodes over the scenes with the trainer in the loop; re-running
+    with the same --run-dir and settings resumes (a larger --episodes goes on further)."""
     config = OptedConfig(method=args.train, **{k: getattr(args, k) for k in TRAIN_FLAGS})
     run = args.run_dir or REPO / 'runs' / f'graph-{args.train}'
-    if (run / 'log.csv').exists():
-        raise SystemExit(f'opted graph: {run} holds a training run already (graph training '
-                         'does not resume); use another --run-dir')
+    if args.groups < 1:
+        raise SystemExit(f'opted graph: --groups {args.groups}; at least one worker group')
+    groups = group_names(args.groups)
+    unknown = [g for g in args.remote_group if g not in groups]
+    if unknown:
+        raise SystemExit(f'opted graph: --remote-group {unknown[0]} is not one of the '
+                         f'{list(groups)} of --groups {args.groups}')
+    if bag_topics is not None and args.groups > 1:
+        raise SystemExit('opted graph: --bag records one worker group (--groups 1)')
     teacher = (args.teacher or DEFAULT_TEACHER) if args.train == 'opted' else None
     if teacher is not None and not Path(teacher).is_file():
         raise SystemExit(f'opted graph: no teacher checkpoint at {teacher} (--teacher)')
@@ -493,55 +723,75 @@ def train_main(args, bag_topics) -> int:
     eval_scenes = load_scene_set(args.eval_scenes) if args.eval_scenes else []
     episodes = args.episodes or config.epochs * len(train_scenes)
     epochs = -(-episodes // len(train_scenes))
+    # a prefix of a longer run's schedule (one seeded permutation per epoch): --episodes may grow
     schedule = episode_schedule(len(train_scenes), epochs, config.seed)[:episodes]
     eval_indices = [len(train_scenes) + j for j in range(len(eval_scenes))]
-    run.mkdir(parents=True, exist_ok=True)
+    # Pinned: what the episodes so far were driven and learnt with (not --episodes: how far).
     settings = {'student': str(args.checkpoint), 'teacher': str(teacher) if teacher else None,
-                'scenes': args.scenes, 'eval_scenes': args.eval_scenes, 'episodes': episodes,
-                'steps': args.steps, **dataclasses.asdict(config)}
-    (run / 'args.json').write_text(json.dumps(settings, indent=1))
+                'scenes': args.scenes, 'eval_scenes': args.eval_scenes, 'steps': args.steps,
+                'groups': args.groups, **dataclasses.asdict(config)}
+    if not pin_settings(run, settings, 'opted graph'):
+        return 2
+    results = metrics.read_json(run / 'eval.json') if (run / 'eval.json').exists() else {}
     if bag_topics is not None:
         bag_topics = list(dict.fromkeys(bag_topics + list(TRAINER_TOPICS)))
-    results: dict = {}
     walls: list[float] = []
+    resumed_rows = []                          # the history this session began with
     started = time.perf_counter()
 
     def build():
         return DrivingGraph(args.checkpoint, train_scenes + eval_scenes, int(schedule[0]),
                             teacher, bag=args.bag, bag_topics=bag_topics, trainer=config,
                             run_dir=run, trainer_parameters=[
-                                Parameter('label_timeout_s', value=args.label_timeout)])
+                                Parameter('label_timeout_s', value=args.label_timeout)],
+                            groups=groups, remote_groups=args.remote_group)
+
+    def next_episodes(trainer) -> dict[str, int]:
+        """Each group's next scene: group k drives episodes k, k + N, ... of the schedule (the
+        trainer's training episodes per group say how far each got, resumed or not)."""
+        return {g: int(schedule[trainer.trained[g] * len(groups) + k])
+                for k, g in enumerate(groups) if trainer.trained[g] * len(groups) + k < episodes}
 
     def train(graph):
+        trainer = graph.trainer
+        resumed_rows.append(len(trainer.history))
+        if trainer.resumed:
+            print(f'resumed {run} after {trainer.episodes_trained} training episodes '
+                  f'({trainer.iteration} updates)', flush=True)
         if graph.bag is not None:
-            graph.bag.set_custom_data('opted.train', json.dumps(settings))
-        if eval_indices:
+            graph.bag.set_custom_data('opted.train', json.dumps({**settings,
+                                                                 'episodes': episodes}))
+        if eval_indices and 'before' not in results:
             results['before'] = graph.evaluate_scenes(eval_indices, args.steps)
             print(f"before: scene score {results['before']['scene_score']:.3f}, label loss "
                   f"{results['before']['label_loss']:.3f} on {args.eval_scenes}")
             metrics.write_json(run / 'eval.json', results)
-        for k, index in enumerate(schedule):
+        while scenes := next_episodes(trainer):
             t0 = time.perf_counter()
-            recording = graph.drive(int(index), 'train', args.steps)
+            recordings = graph.drive_groups(scenes, 'train', args.steps)
             walls.append(time.perf_counter() - t0)
-            stats = graph.trainer.history[-1]
-            print(f"episode {k + 1}/{episodes} {stats['scene_id']}: {recording.steps} states, "
-                  f"{stats['states']} labelled, in {walls[-1]:.1f} s, loss {stats['loss']:.3f}"
-                  + (f", update {stats['iteration']}: buffer loss "
-                     f"{stats['buffer_loss_before']:.3f} -> {stats['buffer_loss_after']:.3f}"
-                     if stats['iteration'] != '' else ''), flush=True)
-        if eval_indices:
+            rows = trainer.history[-len(scenes):]
+            for k, stats in enumerate(rows, trainer.episodes_trained - len(rows) + 1):
+                name = group_topic(stats['group'], stats['scene_id'])
+                print(f"episode {k}/{episodes} {name}: {recordings[stats['group']].steps} states, "
+                      f"{stats['states']} labelled, in {walls[-1]:.1f} s, loss "
+                      f"{stats['loss']:.3f}" + (f", update {stats['iteration']}: buffer loss "
+                                                f"{stats['buffer_loss_before']:.3f} -> "
+                                                f"{stats['buffer_loss_after']:.3f}"
+                                                if stats['iteration'] != '' else ''), flush=True)
+        if eval_indices and results.get('episodes') != trainer.episodes_trained:
             results['after'] = graph.evaluate_scenes(eval_indices, args.steps)
-            results['episodes'] = episodes
+            results['episodes'] = trainer.episodes_trained
             metrics.write_json(run / 'eval.json', results)
 
-    graph, interrupted = run_interruptibly(build, train)
+    graph, interrupted = run_interruptibly(build, train, args.network)
     if graph is None:
         return 0
     trainer = graph.trainer
-    states = sum(h['states'] for h in trainer.history if h['mode'] == 'train')
+    session = trainer.history[resumed_rows[0] if resumed_rows else len(trainer.history):]
+    states = sum(h['states'] for h in session if h['mode'] == 'train')
     wall = sum(walls)
-    print(f'{trainer.episodes_trained} training episodes ({states} labelled states, '
+    print(f'{trainer.episodes_trained} training episodes ({states} labelled states this session, '
           f'{states / max(wall, 1e-9):.1f} states/s with labels and updates), '
           f'{trainer.iteration} updates, {trainer.label_timeouts} label calls re-sent'
           + (' (interrupted)' if interrupted else '')
@@ -555,4 +805,41 @@ def train_main(args, bag_topics) -> int:
         print(f'student: {run / "student.pt"}; log: {run / "log.csv"}')
     if graph.bag is not None:
         print(f'bag: {graph.bag.writer.count} messages in {graph.bag.path}')
+    return 0
+
+
+def worker_main(args) -> int:
+    """`opted graph --worker-group NAME`: only that worker group's simulator, student and
+    controller, in namespace /NAME, until Ctrl-C; the graph of `opted graph --train ...
+    --remote-group NAME` (this machine or another one on the ROS domain) drives its episodes."""
+    if args.train is None:
+        raise SystemExit('opted graph: --worker-group joins a training run; give its --train')
+    try:
+        name = check_groups((args.worker_group,))[0]
+    except ValueError as exc:
+        raise SystemExit(f'opted graph: --worker-group: {exc}')
+    # the driving graph's list: the scene indices it sends count in it
+    scenes = load_scene_set(args.scenes) + (load_scene_set(args.eval_scenes)
+                                            if args.eval_scenes else [])
+
+    def serve(group: WorkerGroup):
+        executor = SingleThreadedExecutor()
+        for node in group.nodes:
+            executor.add_node(node)
+        print(f'worker group /{name}: simulator, student and controller up ({len(scenes)} '
+              f'scenes); waiting for `opted graph --train {args.train} --remote-group {name}`',
+              flush=True)
+        try:
+            while True:
+                with INTERRUPTS.critical():
+                    executor.spin_once(timeout_sec=0.1)
+        finally:
+            executor.shutdown()
+
+    group, _ = run_interruptibly(
+        lambda: WorkerGroup(name, args.checkpoint, scenes, method=args.train), serve,
+        args.network)
+    if group is not None:
+        print(f'worker group /{name}: {group.sim.commands_applied} commands applied in its '
+              'last episode; stopped')
     return 0

@@ -38,17 +38,41 @@ else the student's plan; in eval mode always the student's), which the graph rem
 controller's plan input. For the other methods `~/output/plan` carries the student's plan and
 nobody needs to listen.
 
-Topics (QoS reliable, volatile, depth 10): inputs `~/input/sample` (StudentSample),
-`~/input/scene_state` (SceneState), `~/input/episode_status` (EpisodeStatus),
-`~/input/decoder_weights_loaded` (std_msgs/String); outputs `~/output/decoder_weights`
-(std_msgs/String, path), `~/output/plan` (WaypointPlan), `~/output/episode` (std_msgs/String).
+Worker groups. Several rollout worker groups (a simulator, a student and a controller each, in
+their own namespace, possibly in other processes or on other machines) may feed the one trainer:
+`groups` names them, and each group has its own inputs `~/input/<group>/...` and RoaD plan
+`~/output/<group>/plan`, its own pairing and episode bookkeeping (an episode is one group's), and
+its own acknowledgement of the weights. Every group's rollouts go into the one buffer, tagged
+with their group, scene and episode (`RolloutBuffer.tags`); the updates follow every
+`opted.scenes_per_iteration` episodes of any group, and the one `~/output/decoder_weights` goes to
+every group's student (`weights_pending` until all of them have confirmed). The default, `['']`,
+is the single group with the plain `~/input/<topic>` names.
+
+Resuming. With a run folder, the trainer saves after every finished episode, atomically,
+`<run_dir>/checkpoint.pt`: the decoder, the optimiser, the buffer (with its tags), the minibatch
+and torch RNG states, its counters, the episodes' history (log.csv's rows) and the training
+episodes per group (where each group is in its episode schedule). A trainer started on a run
+folder holding one continues from it (the same checkpoint, groups and `opted.*`, else it refuses
+naming the difference), rewrites log.csv from the history it resumed (a row written after the
+last save is dropped, so every episode is logged once) and, once `publish_weights` is called,
+sends the students the decoder it resumed with.
+
+Topics (QoS reliable, volatile, depth 10), per group (`<g>/` left out for the group ''): inputs
+`~/input/<g>/sample` (StudentSample), `~/input/<g>/scene_state` (SceneState),
+`~/input/<g>/episode_status` (EpisodeStatus), `~/input/<g>/decoder_weights_loaded`
+(std_msgs/String); outputs `~/output/<g>/plan` (WaypointPlan); for all groups
+`~/output/decoder_weights` (std_msgs/String, path), `~/output/episode` (std_msgs/String).
 Service client: `label_service` (default `/teacher/label_state`, opted only).
 Parameters: TrainerNodeConfig below and `opted.*` (OptedConfig); `mode` may be set while running.
 """
 from __future__ import annotations
 
+import csv
+import dataclasses
+import io
 import json
 import math
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -63,6 +87,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from std_msgs.msg import String
 
+from opted_sim.atomic import write_atomic, write_text_atomic
 from opted_sim.paths import repo_root
 from opted_sim.ros.lifecycle import run_node
 from opted_sim.ros.params import declare_config
@@ -79,7 +104,26 @@ DEFAULT_CHECKPOINT = repo_root() / 'checkpoints' / 'student-ltf' / 'student.pt'
 LOG_FIELDS = ('episode', 'mode', 'scene_id', 'states', 'unlabelled', 'label_timeouts',
               'episode_s', 'loss', 'plan_target_m', 'recovering_fraction', 'iteration',
               'loss_first', 'loss_last', 'buffer_loss_before', 'buffer_loss_after', 'update_s',
-              'buffer_rollouts', 'buffer_states')
+              'buffer_rollouts', 'buffer_states', 'group')
+STATE_FILE = 'checkpoint.pt'
+GROUP_NAME = re.compile(r'[A-Za-z][A-Za-z0-9_]*')
+
+
+def group_topic(group: str, topic: str) -> str:
+    """Worker group `group`'s `topic` below a node's ~/input or ~/output (the group '': `topic`)."""
+    return f'{group}/{topic}' if group else topic
+
+
+def check_groups(groups: Sequence[str]) -> tuple[str, ...]:
+    """The worker groups' namespaces: [''] (one group, the root namespace) or distinct names."""
+    groups = tuple(groups)
+    if groups == ('',):
+        return groups
+    bad = [g for g in groups if not GROUP_NAME.fullmatch(g)]
+    if not groups or bad or len(set(groups)) != len(groups):
+        raise ValueError(f"groups: {list(groups)}; expected [''] or distinct names like "
+                         "'group0' (a letter, then letters, digits, _)")
+    return groups
 
 
 @dataclass(frozen=True)
@@ -99,11 +143,15 @@ class TrainerNodeConfig:
     label_attempts: int = field(default=3, metadata={
         'doc': 'calls answered STATUS_ERROR before a state is kept unlabelled (timeouts retry '
                'without limit)'})
+    groups: tuple[str, ...] = field(default=('',), metadata={
+        'doc': "namespaces of the worker groups feeding the trainer, inputs "
+               "~/input/<group>/<topic>; [''] (default): one group, inputs ~/input/<topic>"})
 
 
 @dataclass(eq=False)
 class _Episode:
     number: int
+    group: str
     mode: str
     scene_id: str
     last_stamp: int
@@ -114,6 +162,17 @@ class _Episode:
     timeouts: int = 0
     unlabelled: int = 0
     recovering: int = 0
+
+
+@dataclass(eq=False)
+class _Group:
+    """One worker group as the trainer sees it: its pairing, its open episode, its student's
+    acknowledgements and its RoaD plan output."""
+    name: str
+    sync: StampSync
+    plan_pub: object = None
+    current: _Episode | None = None
+    loaded: int = 0                                  # weights its student confirmed loading
 
 
 @dataclass(eq=False)
@@ -132,6 +191,10 @@ def plan_xy(plan: WaypointPlan) -> np.ndarray:
 
 
 class TrainerNode(Node):
+    # what a checkpoint.pt keeps besides the tensors, the history and the episodes per group
+    COUNTERS = ('started_episodes', 'episodes_finished', 'episodes_trained', 'iteration',
+                'label_calls', 'label_timeouts')
+
     def __init__(self, scenes: Sequence[Scene] | None = None, opted: OptedConfig | None = None,
                  **kwargs):
         """scenes: the episodes' scenes in process (bc / road; else the `scenes` parameter);
@@ -156,18 +219,24 @@ class TrainerNode(Node):
         if self.config.method in ('bc', 'road'):
             self._load_bank(scenes)
 
-        self.sync = StampSync(('sample', 'scene_state', 'episode_status'), self._on_state)
-        self.create_subscription(StudentSample, '~/input/sample', self.sync.callback('sample'),
-                                 LOCKSTEP_QOS)
-        self.create_subscription(SceneState, '~/input/scene_state',
-                                 self.sync.callback('scene_state'), LOCKSTEP_QOS)
-        self.create_subscription(EpisodeStatus, '~/input/episode_status',
-                                 self.sync.callback('episode_status'), LOCKSTEP_QOS)
-        self.create_subscription(String, '~/input/decoder_weights_loaded', self._on_loaded,
-                                 LOCKSTEP_QOS)
+        self.groups: dict[str, _Group] = {}
+        for name in check_groups(self.settings.groups):
+            group = self.groups[name] = _Group(name, StampSync(
+                ('sample', 'scene_state', 'episode_status'),
+                lambda stamp, msgs, g=name: self._on_state(g, stamp, msgs)))
+            topic = f'~/input/{group_topic(name, "")}'
+            self.create_subscription(StudentSample, topic + 'sample',
+                                     group.sync.callback('sample'), LOCKSTEP_QOS)
+            self.create_subscription(SceneState, topic + 'scene_state',
+                                     group.sync.callback('scene_state'), LOCKSTEP_QOS)
+            self.create_subscription(EpisodeStatus, topic + 'episode_status',
+                                     group.sync.callback('episode_status'), LOCKSTEP_QOS)
+            self.create_subscription(String, topic + 'decoder_weights_loaded',
+                                     lambda msg, g=group: self._on_loaded(g), LOCKSTEP_QOS)
+            group.plan_pub = self.create_publisher(
+                WaypointPlan, f'~/output/{group_topic(name, "plan")}', LOCKSTEP_QOS)
         self.weights_pub = self.create_publisher(String, '~/output/decoder_weights',
                                                  LOCKSTEP_QOS)
-        self.plan_pub = self.create_publisher(WaypointPlan, '~/output/plan', LOCKSTEP_QOS)
         self.episode_pub = self.create_publisher(String, '~/output/episode', LOCKSTEP_QOS)
         self.client = self.create_client(LabelState, self.settings.label_service) \
             if self.config.method == 'opted' else None
@@ -175,23 +244,28 @@ class TrainerNode(Node):
         self.create_timer(0.05, self._service_labels, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.add_on_set_parameters_callback(self._on_parameters)
 
-        self.current: _Episode | None = None
         self.closing: list[_Episode] = []      # ended, waiting for labels (in order)
         self.labels: dict[tuple[int, int], _Label] = {}
         self.started_episodes = 0
         self.episodes_finished = 0
         self.episodes_trained = 0
+        self.trained = dict.fromkeys(self.groups, 0)  # training episodes finished per group
         self.iteration = 0
         self.weights_published = 0
-        self.weights_loaded = 0
         self.label_calls = 0
         self.label_timeouts = 0
         self.history: list[dict] = []
         self._waiting_logged = 0.0
+        self.resumed = self.run_dir is not None and (self.run_dir / STATE_FILE).exists()
+        if self.resumed:
+            self._restore(self.run_dir / STATE_FILE)
         self.get_logger().info(
             f'{self.config.method} trainer ({self.mode}) for {self.settings.checkpoint}'
+            + (f', groups {list(self.groups)}' if list(self.groups) != [''] else '')
             + (f', labels from {self.client.srv_name}' if self.client else '')
-            + (f', run folder {self.run_dir}' if self.run_dir else ''))
+            + (f', run folder {self.run_dir}' if self.run_dir else '')
+            + (f', resumed after {self.episodes_finished} episodes ({self.iteration} updates)'
+               if self.resumed else ''))
 
     def _load_bank(self, scenes):
         from opted_sim.bank import pack_scenes
@@ -214,14 +288,20 @@ class TrainerNode(Node):
         return sum(1 for r in self.labels.values() if r.future is not None)
 
     @property
+    def weights_loaded(self) -> int:
+        """Published weights every group's student has confirmed loading."""
+        return min(g.loaded for g in self.groups.values())
+
+    @property
     def weights_pending(self) -> bool:
-        """Published weights the student has not confirmed loading."""
+        """Published weights some group's student has not confirmed loading."""
         return self.weights_loaded < self.weights_published
 
     @property
     def idle(self) -> bool:
-        """No episode open or waiting for labels, and the student has the latest weights."""
-        return self.current is None and not self.closing and not self.weights_pending
+        """No episode open or waiting for labels, and every student has the latest weights."""
+        return all(g.current is None for g in self.groups.values()) and not self.closing \
+            and not self.weights_pending
 
     def _on_parameters(self, params):
         for p in params:
@@ -236,16 +316,17 @@ class TrainerNode(Node):
                 self.mode = p.value
         return SetParametersResult(successful=True)
 
-    def _on_loaded(self, msg: String):
-        self.weights_loaded += 1
+    def _on_loaded(self, group: _Group):
+        group.loaded += 1
 
     # ---------------------------------------------------------------------------- pairing
-    def _on_state(self, stamp: int, msgs: dict):
+    def _on_state(self, name: str, stamp: int, msgs: dict):
         sample, state, status = msgs['sample'], msgs['scene_state'], msgs['episode_status']
-        ep = self.current
+        group = self.groups[name]
+        ep = group.current
         if ep is not None and stamp in ep.stamps:
             if ep.stamps[stamp] is not None:
-                self.plan_pub.publish(ep.stamps[stamp])      # a repeated state: the same plan
+                group.plan_pub.publish(ep.stamps[stamp])     # a repeated state: the same plan
             return
         if ep is None or stamp < ep.last_stamp or state.scene_id != ep.scene_id:
             if ep is not None:
@@ -253,14 +334,14 @@ class TrainerNode(Node):
                     f'episode {ep.number} ({ep.scene_id}) ended without its done state, after '
                     f'{len(ep.states)} states')
                 self._end(ep, max(ep.states, default=-1) + 1)
-            ep = self.current = _Episode(self.started_episodes, self.mode, state.scene_id,
-                                         stamp, time.monotonic())
+            ep = group.current = _Episode(self.started_episodes, name, self.mode,
+                                          state.scene_id, stamp, time.monotonic())
             self.started_episodes += 1
         ep.last_stamp = stamp
         executed = sample.plan
         if status.done:
             ep.stamps[stamp] = executed
-            self.plan_pub.publish(executed)
+            group.plan_pub.publish(executed)
             self._end(ep, int(status.step))
             return
         step = int(status.step)
@@ -292,14 +373,15 @@ class TrainerNode(Node):
                         for t, (x, y) in zip(self.times, target[0])])
         ep.states[step] = row
         ep.stamps[stamp] = executed
-        self.plan_pub.publish(executed)
+        group.plan_pub.publish(executed)
         self._finish_ready()
 
     def _end(self, ep: _Episode, end: int):
         ep.end = end
         self.closing.append(ep)
-        if self.current is ep:
-            self.current = None
+        group = self.groups[ep.group]
+        if group.current is ep:
+            group.current = None
         self._finish_ready()
 
     # ---------------------------------------------------------------------------- labels
@@ -406,10 +488,12 @@ class TrainerNode(Node):
             'episode_s': round(time.monotonic() - ep.started, 3),
             'loss': rollouts_loss(self.model, [rollout], self.config),
             'plan_target_m': float(gap[valid].mean()) if valid.any() else math.nan,
-            'recovering_fraction': ep.recovering / len(rows)})
+            'recovering_fraction': ep.recovering / len(rows), 'group': ep.group})
         if ep.mode == 'train':
-            self.buffer.add(rollout)
+            self.buffer.add(rollout, {'group': ep.group, 'scene_id': ep.scene_id,
+                                      'episode': ep.number})
             self.episodes_trained += 1
+            self.trained[ep.group] += 1
             if self.episodes_trained % self.config.scenes_per_iteration == 0:
                 stats.update(self._update())
         self.history.append(stats)
@@ -417,9 +501,11 @@ class TrainerNode(Node):
         if self.run_dir is not None:
             from opted_teacher.ppo import write_log_row
             write_log_row(self.run_dir / 'log.csv', stats)
+            self._save()
         self.episode_pub.publish(String(data=json.dumps(stats)))
         self.get_logger().info(
-            f"episode {ep.number} ({ep.mode}, {ep.scene_id}): {len(rows)} states, loss "
+            f"episode {ep.number} ({ep.mode}, {group_topic(ep.group, ep.scene_id)}): "
+            f"{len(rows)} states, loss "
             f"{stats['loss']:.3f}" + (f", update {stats['iteration']}: buffer loss "
                                       f"{stats['buffer_loss_before']:.3f} -> "
                                       f"{stats['buffer_loss_after']:.3f}"
@@ -432,19 +518,57 @@ class TrainerNode(Node):
         seconds = time.perf_counter() - started
         self.iteration += 1
         after = buffer_loss(self.model, self.buffer, self.config)
-        self._publish_weights()
+        self.publish_weights()
         return {'iteration': self.iteration, 'loss_first': losses[0], 'loss_last': losses[-1],
                 'buffer_loss_before': before, 'buffer_loss_after': after,
                 'update_s': round(seconds, 3), 'buffer_rollouts': len(self.buffer),
                 'buffer_states': self.buffer.states}
 
-    def _publish_weights(self):
+    def publish_weights(self):
+        """Save the student to `<run_dir>/student.pt` and send every group's student its path
+        (after each update; the graph calls it once more on resuming, for the new students)."""
         path = self.run_dir / 'student.pt'
         save_student(path, self.model, {
             'finetuned_from': self.settings.checkpoint, 'method': self.config.method,
             'episodes': self.episodes_trained, 'iteration': self.iteration})
         self.weights_published += 1
         self.weights_pub.publish(String(data=str(path)))
+
+    # ---------------------------------------------------------------------------- resuming
+    def _settings(self) -> dict:
+        """What a resumed run must have been started with."""
+        return {'checkpoint': self.settings.checkpoint, 'groups': list(self.groups),
+                **{f'opted.{k}': v for k, v in dataclasses.asdict(self.config).items()}}
+
+    def _save(self):
+        state = {'settings': self._settings(), 'model': self.model.state_dict(),
+                 'optimiser': self.optimiser.state_dict(), 'buffer': self.buffer.state_dict(),
+                 'rng': self.rng.bit_generator.state, 'torch_rng': torch.get_rng_state(),
+                 'history': self.history, 'trained': self.trained, 'counters': {
+                     k: getattr(self, k) for k in self.COUNTERS}}
+        write_atomic(self.run_dir / STATE_FILE, lambda f: torch.save(state, f))
+
+    def _restore(self, path: Path):
+        state = torch.load(path, map_location='cpu', weights_only=True)
+        for key, value in self._settings().items():
+            if state['settings'].get(key) != value:
+                raise ValueError(f"{path}: the run was started with {key}="
+                                 f"{state['settings'].get(key)!r}, not {value!r}")
+        self.model.load_state_dict(state['model'])
+        self.optimiser.load_state_dict(state['optimiser'])
+        self.buffer.load_state_dict(state['buffer'])
+        self.rng.bit_generator.state = state['rng']
+        torch.set_rng_state(state['torch_rng'])
+        self.history = list(state['history'])
+        self.trained = dict(state['trained'])
+        for key in self.COUNTERS:
+            setattr(self, key, int(state['counters'][key]))
+        # log.csv again from the history: a row appended after the last save goes
+        text = io.StringIO()
+        writer = csv.DictWriter(text, fieldnames=list(LOG_FIELDS))
+        writer.writeheader()
+        writer.writerows(self.history)
+        write_text_atomic(self.run_dir / 'log.csv', text.getvalue())
 
 
 def main(args=None):
