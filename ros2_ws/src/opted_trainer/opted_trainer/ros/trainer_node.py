@@ -12,10 +12,12 @@ order; a stamp seen before in the episode is a repeat (ignored); a stamp older t
 starts a new episode. Every state but the done one (the log's last, which takes no command)
 becomes one buffer entry, as in `opted.collect`.
 
-Labels. `opted`: the trainer asks the teacher's LabelState service at the state (waypoint_times =
-the student's, `allow_partial`: near the log's end the waypoints the teacher could not reach
-come back invalid and get no loss weight). Calls are asynchronous: driving never waits for a
-label. A call not answered within `label_timeout_s` (wall time) is dropped and sent again, and
+Labels. `opted`: the trainer asks the teacher's LabelStates service for the states (waypoint_times
+= the student's, `allow_partial`: near the log's end the waypoints the teacher could not reach
+come back invalid and get no loss weight), several states per call so Lambda labels them in one
+batch: a call goes out once `label_batch` states wait, their episode has ended, or the oldest
+waited `label_wait_s`. Calls are asynchronous: driving never waits for a label. A call not
+answered within `label_timeout_s` (wall time) is dropped and its states sent again, and
 while the service is gone (teacher stopped or restarted) the requests wait and go out once it
 is back: no pair is lost. A label the service refuses (unknown scene, invalid state) is kept
 with every waypoint invalid and counted as `unlabelled`. `bc` / `road`: the target is the
@@ -62,7 +64,7 @@ Topics (QoS reliable, volatile, depth 10), per group (`<g>/` left out for the gr
 `~/input/<g>/episode_status` (EpisodeStatus), `~/input/<g>/decoder_weights_loaded`
 (std_msgs/String); outputs `~/output/<g>/plan` (WaypointPlan); for all groups
 `~/output/decoder_weights` (std_msgs/String, path), `~/output/episode` (std_msgs/String).
-Service client: `label_service` (default `/teacher/label_state`, opted only).
+Service client: `label_service` (default `/teacher/label_states`, LabelStates, opted only).
 Parameters: TrainerNodeConfig below and `opted.*` (OptedConfig); `mode` may be set while running.
 """
 from __future__ import annotations
@@ -80,8 +82,10 @@ from typing import Sequence
 
 import numpy as np
 import torch
-from opted_interfaces.msg import EpisodeStatus, SceneState, StudentSample, Waypoint, WaypointPlan
-from opted_interfaces.srv import LabelState
+from opted_interfaces.msg import (
+    EpisodeStatus, SceneState, StateLabel, StudentSample, Waypoint, WaypointPlan,
+)
+from opted_interfaces.srv import LabelStates
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
@@ -136,8 +140,13 @@ class TrainerNodeConfig:
         'doc': 'folder for student.pt (the published weights) and log.csv; needed to train'})
     scenes: str = field(default='', metadata={
         'doc': 'scene set of the episodes (bc / road: the logged continuation)'})
-    label_service: str = field(default='/teacher/label_state', metadata={
-        'doc': "the teacher's LabelState service (opted)"})
+    label_service: str = field(default='/teacher/label_states', metadata={
+        'doc': "the teacher's LabelStates (batch) service (opted)"})
+    label_batch: int = field(default=128, metadata={
+        'doc': 'states per label call at most; a call goes out once this many wait, their '
+               'episode has ended, or the oldest waited label_wait_s'})
+    label_wait_s: float = field(default=0.5, metadata={
+        'doc': 's of wall time a state waits for more to share its label call'})
     label_timeout_s: float = field(default=5.0, metadata={
         'doc': 's of wall time before an unanswered label call is sent again'})
     label_attempts: int = field(default=3, metadata={
@@ -179,9 +188,10 @@ class _Group:
 class _Label:
     episode: _Episode
     step: int
-    request: LabelState.Request
-    future: object = None
+    state: SceneState
+    future: object = None                            # the batch call it travels in
     sent_at: float = 0.0
+    queued_at: float = 0.0
     attempts: int = 0
     errors: int = 0
 
@@ -238,8 +248,9 @@ class TrainerNode(Node):
         self.weights_pub = self.create_publisher(String, '~/output/decoder_weights',
                                                  LOCKSTEP_QOS)
         self.episode_pub = self.create_publisher(String, '~/output/episode', LOCKSTEP_QOS)
-        self.client = self.create_client(LabelState, self.settings.label_service) \
+        self.client = self.create_client(LabelStates, self.settings.label_service) \
             if self.config.method == 'opted' else None
+        self._calls: dict[int, tuple[object, list[_Label]]] = {}   # id(future) -> its labels
         # Wall time: sim time stands still between episodes and while labels are awaited.
         self.create_timer(0.05, self._service_labels, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.add_on_set_parameters_callback(self._on_parameters)
@@ -378,6 +389,8 @@ class TrainerNode(Node):
 
     def _end(self, ep: _Episode, end: int):
         ep.end = end
+        if self.client is not None:
+            self._send_ready()                # its last labels go out without waiting
         self.closing.append(ep)
         group = self.groups[ep.group]
         if group.current is ep:
@@ -386,78 +399,116 @@ class TrainerNode(Node):
 
     # ---------------------------------------------------------------------------- labels
     def _request_label(self, ep: _Episode, step: int, state: SceneState):
-        request = LabelState.Request(state=state, waypoint_times=[float(t) for t in self.times],
-                                     allow_partial=True)
-        label = _Label(ep, step, request)
+        label = _Label(ep, step, state, queued_at=time.monotonic())
         self.labels[(ep.number, step)] = label
-        self._send(label)
+        self._send_ready()
 
-    def _send(self, label: _Label) -> bool:
+    def _send_ready(self, now: float | None = None) -> int:
+        """Send the labels waiting for a call, in calls of at most `label_batch` states, once
+        enough wait, their episode has ended or the oldest waited `label_wait_s`; returns how
+        many still wait for the service."""
+        queued = [label for label in self.labels.values() if label.future is None]
+        if not queued:
+            return 0
+        now = time.monotonic() if now is None else now
+        settings = self.settings
+        due = len(queued) >= settings.label_batch or \
+            any(label.episode.end is not None for label in queued) or \
+            now - min(label.queued_at for label in queued) >= settings.label_wait_s
+        if not due:
+            return 0
         if not self.client.service_is_ready():
-            return False
-        label.future = self.client.call_async(label.request)
-        label.sent_at = time.monotonic()
-        label.attempts += 1
-        self.label_calls += 1
-        label.future.add_done_callback(lambda f, r=label: self._on_answer(r, f))
-        return True
+            return len(queued)
+        times = [float(t) for t in self.times]
+        for first in range(0, len(queued), settings.label_batch):
+            labels = queued[first:first + settings.label_batch]
+            future = self.client.call_async(LabelStates.Request(
+                states=[label.state for label in labels], waypoint_times=times,
+                allow_partial=True))
+            for label in labels:
+                label.future, label.sent_at = future, now
+                label.attempts += 1
+            self._calls[id(future)] = (future, labels)
+            self.label_calls += 1
+            future.add_done_callback(self._on_answer)
+        return 0
 
     def _service_labels(self):
-        """Send what waits for the service; drop and re-send calls past their timeout."""
+        """Send what waits (for company or for the service); drop and re-send calls past their
+        timeout."""
         if not self.labels:
             return
         now = time.monotonic()
-        waiting, late = 0, []
-        for label in list(self.labels.values()):
-            if label.future is not None and not label.future.done() and \
-                    now - label.sent_at > self.settings.label_timeout_s:
-                self.client.remove_pending_request(label.future)
-                label.future = None
-                label.episode.timeouts += 1
-                self.label_timeouts += 1
-                late.append(label)
-            if label.future is None and not self._send(label):
-                waiting += 1
+        late = []
+        for key, (future, labels) in list(self._calls.items()):
+            if not future.done() and now - labels[0].sent_at > self.settings.label_timeout_s:
+                self.client.remove_pending_request(future)
+                del self._calls[key]
+                for label in labels:
+                    if label.future is future:
+                        label.future = None
+                        label.queued_at = now - self.settings.label_wait_s   # due at once
+                        label.episode.timeouts += 1
+                        self.label_timeouts += 1
+                        late.append(label)
+        waiting = self._send_ready(now)
         if late:
             steps = [label.step for label in late]
             self.get_logger().warning(
-                f'{len(late)} label calls (states {min(steps)}..{max(steps)} of episode '
+                f'{len(late)} labels (states {min(steps)}..{max(steps)} of episode '
                 f'{late[0].episode.number}) not answered within {self.settings.label_timeout_s} '
                 f's: sent again' + (f' once {self.client.srv_name} is back' if waiting else ''))
         if waiting and now - self._waiting_logged > 2.0:
             self._waiting_logged = now
             self.get_logger().warning(f'{self.client.srv_name} is not available: {waiting} '
-                                      'label calls wait for it')
+                                      'labels wait for it')
 
-    def _on_answer(self, label: _Label, future):
-        key = (label.episode.number, label.step)
-        if self.labels.get(key) is not label or label.future is not future:
+    def _on_answer(self, future):
+        call = self._calls.pop(id(future), None)
+        if call is None or call[0] is not future:
             return                                   # a call replaced by its re-send
+        labels = call[1]
         response = future.result()
-        label.future = None
-        if response is None:
-            return                                   # cancelled: the timer sends it again
+        if response is None:                         # cancelled: the timer sends them again
+            for label in labels:
+                if label.future is future:
+                    label.future = None
+            return
+        if response.status != LabelStates.Response.STATUS_OK or \
+                len(response.labels) != len(labels):
+            answers = [StateLabel(status=StateLabel.STATUS_ERROR, message=response.message or
+                                  f'{len(response.labels)} labels for {len(labels)} states')
+                       ] * len(labels)
+        else:
+            answers = response.labels
+        for label, answer in zip(labels, answers):
+            if label.future is future:
+                label.future = None
+                self._apply(label, answer)
+        self._finish_ready()
+
+    def _apply(self, label: _Label, answer: StateLabel):
+        key = (label.episode.number, label.step)
         row = label.episode.states[label.step]
         k = len(self.times)
-        if response.status == LabelState.Response.STATUS_OK and \
-                len(response.plan.waypoints) == k:
-            row['target'] = plan_xy(response.plan)
-            row['valid'] = np.asarray(response.valid, bool) if len(response.valid) == k else \
+        if answer.status == StateLabel.STATUS_OK and len(answer.plan.waypoints) == k:
+            row['target'] = plan_xy(answer.plan)
+            row['valid'] = np.asarray(answer.valid, bool) if len(answer.valid) == k else \
                 np.ones(k, bool)
-        elif response.status == LabelState.Response.STATUS_ERROR and \
+        elif answer.status == StateLabel.STATUS_ERROR and \
                 label.errors + 1 < self.settings.label_attempts:
             label.errors += 1
-            self.get_logger().warning(f'label of state {label.step}: {response.message}; '
+            label.queued_at = time.monotonic() - self.settings.label_wait_s
+            self.get_logger().warning(f'label of state {label.step}: {answer.message}; '
                                       'asking again')
             return
         else:
             self.get_logger().error(
-                f'label of state {label.step} refused (status {response.status}: '
-                f'{response.message}): kept with no valid waypoint')
+                f'label of state {label.step} refused (status {answer.status}: '
+                f'{answer.message}): kept with no valid waypoint')
             row['target'], row['valid'] = row['plan'], np.zeros(k, bool)
             label.episode.unlabelled += 1
         del self.labels[key]
-        self._finish_ready()
 
     # ---------------------------------------------------------------------------- episodes
     def _finish_ready(self):
