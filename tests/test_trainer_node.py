@@ -259,3 +259,40 @@ def test_graph_train_command_writes_its_run_folder(checkpoint, tmp_path):
     assert len(rows) == 1 + 4                     # eval, two training episodes, eval
     assert (run / 'student.pt').is_file() and (run / 'args.json').is_file()
     assert '2 training episodes' in result.stdout
+
+
+def test_main_job_fine_tunes_through_the_graph_and_its_bag_replays_the_scores(tmp_path):
+    """`scripts/opted demo` on a tiny budget: shipped student and teacher, 2 real training
+    episodes, scored through the graph before and after and in process; the multi-episode bag
+    alone gives the graph's before / after scores again."""
+    from opted_sim import metrics
+    from opted_trainer.replay import replay_run
+    from opted_trainer.ros.main_job import main
+    out = tmp_path / 'demo'
+    with torch_threads(1):
+        assert main(['--scenes', 'womd:train:2', '--heldout', 'womd:test:1', '--epochs', '1',
+                     '--scenes-per-iteration', '1', '--graph-eval', 'womd:train:2',
+                     '--out', str(out)]) == 0
+    for name in ('summary.md', 'scores.png', 'curve.png', 'student.pt', 'log.csv', 'eval.json',
+                 'scores.json'):
+        assert (out / name).is_file(), name
+    summary = (out / 'summary.md').read_text()
+    assert 'Training episodes: 2' in summary and 'decoder updates: 2' in summary
+    assert summary.count('| + OPTED |') == 3           # graph, training and held-out tables
+    scored = metrics.read_json(out / 'scores.json')
+    assert set(scored) == {'womd:train:2', 'womd:test:1'}
+    assert all(set(v) == {'base', '+ OPTED'} for v in scored.values())
+    # In process and through the graph, the base student scores the same on the same scenes.
+    graph = metrics.read_json(out / 'eval.json')
+    # (base: equal to 1e-9; fine-tuned: measured 3e-7 apart, a float32-level difference in the
+    # decoder's plans that was not traced further)
+    for name, key, tol in (('base', 'before', 1e-9), ('+ OPTED', 'after', 1e-5)):
+        assert scored['womd:train:2'][name]['scene_score'] == pytest.approx(
+            graph[key]['scene_score'], abs=tol), name
+    replayed = replay_run(out / 'bag')
+    assert list(replayed['phases']) == ['eval', 'train', 'eval 2']
+    assert [p['episodes'] for p in replayed['phases'].values()] == [2, 2, 2]
+    for phase, key in (('eval', 'before'), ('eval 2', 'after')):
+        for metric in ('scene_score', 'progress', 'collision_at_fault_rate', 'offroad_rate'):
+            assert replayed['phases'][phase]['metrics'][metric] == pytest.approx(
+                graph[key][metric], abs=1e-9), (phase, metric)

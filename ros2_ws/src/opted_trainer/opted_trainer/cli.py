@@ -10,9 +10,12 @@ import importlib
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    'demo': ('opted_trainer.ros.demo_graph:main',
-             'the main job: the shipped teacher labels a shipped real scene over ROS 2 (scene '
-             'source, Lambda label service, student-side client)'),
+    'demo': ('opted_trainer.ros.main_job:main',
+             'the main job: OPTED fine-tuning of the shipped student through the ROS 2 graph on '
+             'shipped real scenes, scored before and after; bag, table and plots'),
+    'label-demo': ('opted_trainer.ros.demo_graph:main',
+                   'the shipped teacher labels a shipped real scene over ROS 2 (scene source, '
+                   'Lambda label service, student-side client)'),
     'graph': ('opted_trainer.ros.graph:main',
               'the closed-loop driving graph over ROS 2 on one scene in lockstep (simulator, '
               'camera student, MPC controller; --teacher adds the label service) and its metrics'),

@@ -3,15 +3,16 @@ ROS 2 graph on shipped real scenes, scored before and after, with the bag, a tab
 
 1. `opted graph --train opted` (graph.py): the simulator, camera student, MPC controller, the
    teacher's Lambda label service and the trainer node drive `--epochs` passes over `--scenes`
-   (real WOMD training ego-episodes) in lockstep; the trainer labels every visited state at the
-   student's waypoint times, fills the FIFO buffer and updates the planning decoder after every
-   episode; the student reloads the new weights. The same graph scores the student closed loop
-   on the training scenes before and after (the trainer in eval mode); everything on the bus is
-   captured in an MCAP bag.
-2. The base and the fine-tuned student are scored on held-out real episodes (`--heldout`, the
-   test split, never trained or tuned on) with the same cores in process (closed_loop.drive; the
-   graph drives a scene identically, tests/test_graph.py), so the table also shows whether the
-   gain carries over to scenes the student has not seen.
+   (the real WOMD training ego-episodes) in lockstep; the trainer labels every visited state at
+   the student's waypoint times (batched LabelStates calls), fills the FIFO buffer and, every
+   `--scenes-per-iteration` episodes, updates the planning decoder, which the student reloads:
+   the schedule of the in-process `opted finetune` and `experiment table1`. Everything on the bus
+   is captured in an MCAP bag; `--graph-eval SPEC` also scores SPEC through the graph before and
+   after (the trainer in eval mode).
+2. The base and the fine-tuned student are scored closed loop on the training scenes and on
+   held-out real episodes (`--heldout`, the test split, never trained or tuned on) with the same
+   cores in process (closed_loop.drive; the graph drives a scene identically to 1e-6 m,
+   tests/test_graph.py, and in process it is several times faster).
 3. The run folder (`--out`, default runs/demo/<UTC time>) gets `summary.md` (the table, the
    command, the wall time), `scores.png`, `curve.png`, and the graph's own `student.pt`,
    `log.csv`, `eval.json`, `args.json` and `bag/`.
@@ -43,18 +44,21 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('--checkpoint', type=Path, default=DEFAULT_STUDENT, help='student to fine-tune')
     p.add_argument('--teacher', type=Path, default=DEFAULT_TEACHER, help='teacher checkpoint')
-    p.add_argument('--scenes', default='womd:train:16',
-                   help='training ego-episodes (scored before and after through the graph)')
-    p.add_argument('--heldout', default='womd:test:16',
+    p.add_argument('--scenes', default='womd:train', help='training ego-episodes')
+    p.add_argument('--heldout', default='womd:test',
                    help="held-out episodes scored in process before and after ('' skips)")
     p.add_argument('--epochs', type=int, default=2, help='passes over --scenes')
+    p.add_argument('--scenes-per-iteration', type=int, default=32,
+                   help='episodes between decoder updates (as opted finetune)')
+    p.add_argument('--graph-eval', default='',
+                   help='also score this scene set through the graph before and after')
     p.add_argument('--out', type=Path, default=None, help='run folder (default runs/demo/<time>)')
     p.add_argument('--no-bag', action='store_true', help='do not record the MCAP bag')
     p.add_argument('--threads', type=int, default=1, help='torch threads')
     return p
 
 
-def heldout_scores(checkpoints: dict[str, Path], spec: str) -> dict[str, dict]:
+def closed_loop_scores(checkpoints: dict[str, Path], spec: str) -> dict[str, dict]:
     """Closed-loop metrics of each student on `spec`, through the renderer and the MPC."""
     from opted_sim.bank import pack_scenes
     from opted_sim.closed_loop import drive, evaluate
@@ -133,7 +137,7 @@ def summary_markdown(command: str, table: dict[str, dict[str, dict]], rows: list
             {phase: {k: {'mean': v} for k, v in result.items() if k in SHOWN}
              for phase, result in phases.items()}), '']
     lines += ['Files: `student.pt` (the fine-tuned student), `log.csv` (one row per episode), '
-              '`eval.json`, `curve.png`, `scores.png`'
+              '`scores.json`, `curve.png`, `scores.png`'
               + (', `bag/` (MCAP; `opted replay` scores a one-episode bag)'
                  if (out / 'bag').exists() else '') + '.', '']
     return '\n'.join(lines)
@@ -148,39 +152,45 @@ def main(argv=None) -> int:
     if args.epochs < 1:
         raise SystemExit(f'opted demo: --epochs must be >= 1 (got {args.epochs})')
     out = args.out or REPO / 'runs' / 'demo' / datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%S')
-    if (out / 'log.csv').exists():
-        raise SystemExit(f'opted demo: {out} holds a run already; pass another --out')
     from opted_sim.scenes.sources import load_scene_set
-    load_scene_set(args.scenes)              # a bad scene set fails here, before ROS starts
-    if args.heldout:
-        load_scene_set(args.heldout)
+    for spec in (args.scenes, args.heldout, args.graph_eval):
+        if spec:
+            load_scene_set(spec)             # a bad scene set fails here, before ROS starts
     started = time.perf_counter()
-    print(f'OPTED through the ROS graph: {args.epochs} passes over {args.scenes}, scored before '
-          f'and after; run folder {out}', flush=True)
+    print(f'OPTED through the ROS graph: {args.epochs} passes over {args.scenes}; run folder '
+          f'{out}', flush=True)
     from opted_trainer.ros import graph
     graph_argv = ['--train', 'opted', '--checkpoint', str(args.checkpoint),
                   '--teacher', str(args.teacher), '--scenes', args.scenes,
-                  '--eval-scenes', args.scenes, '--epochs', str(args.epochs),
+                  '--epochs', str(args.epochs),
+                  '--scenes-per-iteration', str(args.scenes_per_iteration),
                   '--run-dir', str(out), '--threads', str(args.threads)]
+    if args.graph_eval:
+        graph_argv += ['--eval-scenes', args.graph_eval]
     if not args.no_bag:
         graph_argv += ['--bag', str(out / 'bag')]
     status = graph.main(graph_argv)
     if status:
         return status
-    scores = metrics.read_json(out / 'eval.json')
-    if 'after' not in scores:
-        print('opted demo: the graph run stopped before the final evaluation; '
-              f'what it wrote is in {out}')
-        return 1
-    table = {f'Training scenes ({args.scenes}), through the graph':
-             {'base': scores['before'], '+ OPTED': scores['after']}}
-    if args.heldout:
-        print(f'scoring base and fine-tuned students on held-out {args.heldout} ...', flush=True)
-        held = heldout_scores({'base': args.checkpoint, '+ OPTED': out / 'student.pt'},
-                              args.heldout)
-        table[f'Held-out scenes ({args.heldout}), in process'] = held
-        metrics.write_json(out / 'heldout.json', held)
     rows = _rows(out / 'log.csv')
+    if len(rows) < args.epochs * len(load_scene_set(args.scenes)) or \
+            not (out / 'student.pt').is_file():
+        print(f'opted demo: the graph run stopped after {len(rows)} training episodes; it '
+              f'resumes with the same command and --out {out}')
+        return 1
+    table = {}
+    if args.graph_eval:
+        scores = metrics.read_json(out / 'eval.json')
+        table[f'{args.graph_eval}, through the graph'] = {
+            'base': scores['before'], '+ OPTED': scores['after']}
+    students = {'base': args.checkpoint, '+ OPTED': out / 'student.pt'}
+    scored = {}
+    for title, spec in (('training scenes', args.scenes), ('held-out scenes', args.heldout)):
+        if spec:
+            print(f'scoring base and fine-tuned students on {title} {spec} ...', flush=True)
+            scored[spec] = closed_loop_scores(students, spec)
+            table[f'{title.capitalize()} ({spec}), in process'] = scored[spec]
+    metrics.write_json(out / 'scores.json', scored)
     plot_curve(out / 'log.csv', out / 'curve.png')
     plot_scores(table, out / 'scores.png')
     text = summary_markdown('scripts/opted demo ' + ' '.join(argv), table, rows,
