@@ -111,6 +111,25 @@ def test_resumed_training_matches_uninterrupted_training(tmp_path):
     np.testing.assert_array_equal(straight.sim.state.ego, resumed.sim.state.ego)
 
 
+def test_value_warmup_moves_only_the_value_head_and_fits_it():
+    torch.set_num_threads(1)
+    bank = pack_scenes([_accelerating_scene(), scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])
+    config = PPOConfig(num_envs=4, rollout_steps=16, minibatches=2, seed=3,
+                       value_warmup_iterations=2)
+    trainer = PPOTrainer(Simulator(bank, 4, SimConfig(max_agents=4, max_roads=8)),
+                         DenseRouteReward(), config, TeacherConfig(width=16, heads=2))
+    # (parameters: the input normalisers' running statistics update as in any iteration)
+    start = {k: v.detach().clone() for k, v in trainer.model.named_parameters()}
+    losses = [trainer.train_iteration()['value_loss'] for _ in range(2)]
+    after = dict(trainer.model.named_parameters())
+    moved = {k for k in start if not torch.equal(start[k], after[k])}
+    assert moved and all(k.startswith('value.') for k in moved), moved
+    assert losses[1] < losses[0]
+    trainer.train_iteration()                       # warm-up over: the policy learns too
+    assert any(not torch.equal(start[k], v) for k, v in trainer.model.named_parameters()
+               if not k.startswith('value.'))
+
+
 def test_lambda_with_a_log_replaying_teacher_returns_the_logged_future():
     scenes = load_womd_file(DATA / 'tfrecord-00000-of-01000_4.json.gz')
     bank = pack_scenes(scenes)

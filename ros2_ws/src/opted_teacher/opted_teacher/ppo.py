@@ -42,6 +42,11 @@ class PPOConfig:
     minibatches: int = field(default=4, metadata={'doc': 'minibatches per epoch'})
     max_grad_norm: float = field(default=0.5, metadata={'doc': 'gradient clip'})
     seed: int = field(default=0, metadata={'doc': 'seeds torch and numpy generators'})
+    value_warmup_iterations: int = field(default=0, metadata={
+        'doc': 'first iterations that fit only the value head (trunk and policy parameters '
+               'frozen; the input normalisers still update): a '
+               'policy started from behaviour cloning has no critic, and advantages from an '
+               'untrained one are noise that pulls the policy away (RLFT)'})
 
 
 def gae(rewards, values, next_values, episode_end, gamma: float, lam: float):
@@ -194,9 +199,15 @@ class PPOTrainer:
                 else:
                     value_loss = 0.5 * ((value - returns[idx]) ** 2).mean()
                 entropy = gaussian_entropy(log_std, len(idx)).mean()
-                loss = policy_loss + c.value_coef * value_loss - c.entropy_coef * entropy
+                warming = self.iteration < c.value_warmup_iterations
+                loss = c.value_coef * value_loss if warming else \
+                    policy_loss + c.value_coef * value_loss - c.entropy_coef * entropy
                 self.optimiser.zero_grad()
                 loss.backward()
+                if warming:                    # only the value head moves (Adam skips None)
+                    for name, param in self.model.named_parameters():
+                        if not name.startswith('value.'):
+                            param.grad = None
                 torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.max_grad_norm)
                 self.optimiser.step()
                 with torch.no_grad():
