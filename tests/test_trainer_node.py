@@ -296,3 +296,21 @@ def test_main_job_fine_tunes_through_the_graph_and_its_bag_replays_the_scores(tm
         for metric in ('scene_score', 'progress', 'collision_at_fault_rate', 'offroad_rate'):
             assert replayed['phases'][phase]['metrics'][metric] == pytest.approx(
                 graph[key][metric], abs=1e-9), (phase, metric)
+
+
+def test_the_last_episode_of_a_run_ends_its_iteration(checkpoint, tmp_path, monkeypatch):
+    """3 episodes, 2 per iteration: updates after episodes 2 and 3 (as `opted finetune`'s shorter
+    last iteration), so no labelled episode is left out of training."""
+    import csv
+    from opted_trainer.ros import graph
+    monkeypatch.setenv('OPTED_CACHE_DIR', str(tmp_path / 'cache'))
+    run = tmp_path / 'run'
+    with torch_threads(1):
+        assert graph.main(['--checkpoint', str(checkpoint), '--train', 'bc', '--scenes',
+                           'gen:target:2', '--episodes', '3', '--steps', '12',
+                           '--scenes-per-iteration', '2', '--updates-per-iteration', '3',
+                           '--batch', '16', '--run-dir', str(run)]) == 0
+    with open(run / 'log.csv', newline='') as f:
+        rows = list(csv.DictReader(f))
+    assert [r['iteration'] for r in rows] == ['', '1', '2']
+    assert [int(r['buffer_rollouts']) for r in rows[1:]] == [2, 3]

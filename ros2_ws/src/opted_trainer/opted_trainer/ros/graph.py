@@ -743,7 +743,8 @@ def train_main(args, bag_topics) -> int:
         return DrivingGraph(args.checkpoint, train_scenes + eval_scenes, int(schedule[0]),
                             teacher, bag=args.bag, bag_topics=bag_topics, trainer=config,
                             run_dir=run, trainer_parameters=[
-                                Parameter('label_timeout_s', value=args.label_timeout)],
+                                Parameter('label_timeout_s', value=args.label_timeout),
+                                Parameter('episodes', value=episodes)],
                             groups=groups, remote_groups=args.remote_group)
 
     def next_episodes(trainer) -> dict[str, int]:

@@ -26,7 +26,8 @@ computed at once; no service.
 
 Episodes. When an episode's done state has come and all its labels are in, its rollout goes
 into the RolloutBuffer (`mode` train; the mode in force when the episode began counts); every
-`opted.scenes_per_iteration` episodes the core's `update` trains the decoder, the student is
+`opted.scenes_per_iteration` episodes, and after the run's last (`episodes`), the core's
+`update` trains the decoder, the student is
 saved to `<run_dir>/student.pt` (save_student, atomic) and that path is published on
 `~/output/decoder_weights`; the student node loads the decoder between two steps and echoes the
 path on its `decoder_weights_loaded` topic (`weights_pending` until then). Mode `eval`: the
@@ -152,6 +153,9 @@ class TrainerNodeConfig:
     label_attempts: int = field(default=3, metadata={
         'doc': 'calls answered STATUS_ERROR before a state is kept unlabelled (timeouts retry '
                'without limit)'})
+    episodes: int = field(default=0, metadata={
+        'doc': "training episodes of the run (0: open-ended); the last one ends an iteration, as "
+               "the shorter last iteration of `opted finetune` does"})
     groups: tuple[str, ...] = field(default=('',), metadata={
         'doc': "namespaces of the worker groups feeding the trainer, inputs "
                "~/input/<group>/<topic>; [''] (default): one group, inputs ~/input/<topic>"})
@@ -545,7 +549,8 @@ class TrainerNode(Node):
                                       'episode': ep.number})
             self.episodes_trained += 1
             self.trained[ep.group] += 1
-            if self.episodes_trained % self.config.scenes_per_iteration == 0:
+            if self.episodes_trained % self.config.scenes_per_iteration == 0 or \
+                    self.episodes_trained == self.settings.episodes:
                 stats.update(self._update())
         self.history.append(stats)
         self.episodes_finished += 1
