@@ -138,7 +138,7 @@ def summary_markdown(command: str, table: dict[str, dict[str, dict]], rows: list
              for phase, result in phases.items()}), '']
     lines += ['Files: `student.pt` (the fine-tuned student), `log.csv` (one row per episode), '
               '`scores.json`, `curve.png`, `scores.png`'
-              + (', `bag/` (MCAP; `opted replay` scores a one-episode bag)'
+              + (', `bag/` (MCAP; `scripts/opted replay` scores its episodes again)'
                  if (out / 'bag').exists() else '') + '.', '']
     return '\n'.join(lines)
 
