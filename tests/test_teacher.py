@@ -1,4 +1,5 @@
 """Teacher core: GAE, policies, PPO learning and resuming, and Lambda."""
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -128,6 +129,14 @@ def test_value_warmup_moves_only_the_value_head_and_fits_it():
     trainer.train_iteration()                       # warm-up over: the policy learns too
     assert any(not torch.equal(start[k], v) for k, v in trainer.model.named_parameters()
                if not k.startswith('value.'))
+    # With fixed input statistics, nothing but the value head moves during a warm-up at all.
+    frozen = PPOTrainer(Simulator(bank, 4, SimConfig(max_agents=4, max_roads=8)),
+                        DenseRouteReward(), dataclasses.replace(config, update_normalisation=False),
+                        TeacherConfig(width=16, heads=2))
+    before = {k: v.clone() for k, v in frozen.model.state_dict().items()}
+    frozen.train_iteration()
+    changed = {k for k, v in frozen.model.state_dict().items() if not torch.equal(before[k], v)}
+    assert changed and all(k.startswith('value.') for k in changed), changed
 
 
 def test_lambda_with_a_log_replaying_teacher_returns_the_logged_future():

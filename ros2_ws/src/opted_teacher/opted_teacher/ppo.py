@@ -42,9 +42,13 @@ class PPOConfig:
     minibatches: int = field(default=4, metadata={'doc': 'minibatches per epoch'})
     max_grad_norm: float = field(default=0.5, metadata={'doc': 'gradient clip'})
     seed: int = field(default=0, metadata={'doc': 'seeds torch and numpy generators'})
+    update_normalisation: bool = field(default=True, metadata={
+        'doc': "update the policy's running input statistics from the rollouts; off to fine-tune "
+               'a policy whose statistics come from elsewhere (RLFT from BC: 8,192 RLFT states '
+               'an iteration against the 45,000 of BC move its inputs within a few iterations)'})
     value_warmup_iterations: int = field(default=0, metadata={
         'doc': 'first iterations that fit only the value head (trunk and policy parameters '
-               'frozen; the input normalisers still update): a '
+               'frozen; the input statistics follow update_normalisation): a '
                'policy started from behaviour cloning has no critic, and advantages from an '
                'untrained one are noise that pulls the policy away (RLFT)'})
 
@@ -113,7 +117,8 @@ class PPOTrainer:
         final_values = []       # per step: V(final observation) of the envs truncated there, else 0
         obs = obs_to_torch(self.sim.obs)
         for _ in range(c.rollout_steps):
-            self.model.update_normalisation(obs)
+            if c.update_normalisation:
+                self.model.update_normalisation(obs)
             state_buf.append(self.state)
             mean, log_std, value, next_state = self.model(obs, self.state)
             action = mean + log_std.exp() * torch.randn_like(mean)

@@ -175,6 +175,9 @@ def sample_efficiency(argv=None) -> int:
     p.add_argument('--rlft-iterations', type=int, default=150,
                    help='PPO iterations (256 envs x 32 steps each)')
     p.add_argument('--rlft-eval-every', type=int, default=10)
+    p.add_argument('--rlft-fixed-normalisation', type=int, default=1,
+                   help="1: RLFT keeps the BC student's input statistics (0: they update from "
+                        'the RLFT rollouts, as when training from scratch)')
     p.add_argument('--rlft-value-warmup', type=int, default=10,
                    help='RLFT iterations that fit only the value head before PPO moves the '
                         'policy (their episodes count)')
@@ -215,7 +218,8 @@ def sample_efficiency(argv=None) -> int:
                   f'(KL {stats["loss_last"]:.4f})')
     # RLFT: PPO continued from the same BC student with the teacher's configuration
     ppo_config = PPOConfig(num_envs=256, rollout_steps=32, lr=3e-4, epochs=1, minibatches=4,
-                           value_warmup_iterations=args.rlft_value_warmup)
+                           value_warmup_iterations=args.rlft_value_warmup,
+                           update_normalisation=not args.rlft_fixed_normalisation)
     ppo = PPOTrainer(Simulator(bank, 256, sim_config), DenseRouteReward(), ppo_config,
                      student.config)
     ppo.model.load_state_dict(student.state_dict())
