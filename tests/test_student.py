@@ -403,3 +403,26 @@ def test_vavam_flow_matching_reduces_the_loss(generated):
     torch.manual_seed(0)
     before, after = fit(build_student(vavam_config(**SMALL)), obs, target, 60, 3e-3, evaluate)
     assert after < 0.6 * before
+
+
+def test_vavam_reads_its_speed_off_the_video_without_being_told(generated):
+    """The ego-motion head learns the measured speed as a target; planning never reads it."""
+    obs, target = fixed_batch(generated, vavam_config(**SMALL))
+    speed = torch.as_tensor(obs.speed, dtype=torch.float32)
+    assert speed.std() > 0.5                                # the batch holds several speeds
+
+    def evaluate(model, x, measured):
+        with torch.no_grad():
+            return (model.estimate_speed(model.encode(x)) - speed).abs().mean().item()
+
+    torch.manual_seed(0)
+    model = build_student(vavam_config(**SMALL))
+    before, after = fit(model, obs, target, 60, 3e-3, evaluate)
+    assert after < 0.5 * before
+    # The plan starts from the estimate, not from the measurement the observation carries.
+    model.eval()
+    with torch.no_grad():
+        latent = model.encode(obs.frames)
+        told = model.plan(latent, speed, None, torch.as_tensor(obs.command))
+        blind = model.plan(latent, None, None, torch.as_tensor(obs.command))
+    assert torch.equal(told, blind)
