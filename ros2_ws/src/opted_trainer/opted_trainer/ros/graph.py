@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import json
 import time
 from pathlib import Path
@@ -440,6 +441,11 @@ class DrivingGraph:
             if not self._spin_until(lambda: not trainer.weights_pending, 30.0):
                 raise RuntimeError('the students did not load the resumed decoder within 30 s')
         finished = trainer.episodes_finished if trainer is not None else 0
+        # What exists now (scenes, models, compiled kernels) lives for the whole run: freeze it out
+        # of the cyclic collector, whose full passes over it stalled a real-time step by ~80 ms
+        # (bench graph: 1-2 of 200 steps missed with the collector, 0 of 200 without it).
+        gc.collect()
+        gc.freeze()
         drivers = {g.name: g for g in self.groups}
         recordings = {name: drivers[name].start(self._spin_until, settings, max_steps)
                       for name, settings in episodes.items()}
