@@ -15,7 +15,9 @@ pytestmark = pytest.mark.ros
 # teacher checkpoint needed. Lockstep and one torch thread are deterministic: the same numbers.
 ARGS = ['--train', 'road', '--scenes', 'gen:target:2', '--eval-scenes', 'gen:target:1:99',
         '--steps', '10', '--updates-per-iteration', '5', '--batch', '16',
-        '--road-threshold-m', '0.5']
+        '--road-threshold-m', '0.5', '--scenes-per-iteration', '1']
+# (an update after every episode: a run stopped by a smaller --episodes made the update of its
+# last episode, as any run's end does, which an uninterrupted longer run makes too only then)
 
 
 @pytest.fixture(autouse=True)

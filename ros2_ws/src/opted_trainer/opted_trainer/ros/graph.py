@@ -700,12 +700,13 @@ def main(argv=None) -> int:
     return 0
 
 
-# OptedConfig fields `opted graph --train` takes as flags; in the graph an update follows every
-# episode unless --scenes-per-iteration says otherwise (`opted finetune` collects 32 first).
+# OptedConfig fields `opted graph --train` takes as flags, with OptedConfig's defaults: an update
+# every 32 episodes and after the run's last, as `opted finetune` (an update after every episode,
+# --scenes-per-iteration 1, over-fitted the first episodes: womd:train:16 went 60.2 % -> 34.3 %).
 TRAIN_FLAGS = ('scenes_per_iteration', 'buffer_rollouts', 'epochs', 'updates_per_iteration',
                'batch', 'lr', 'consumed_s', 'consumed_weight', 'road_threshold_m',
                'road_blend_s', 'seed')
-GRAPH_DEFAULTS = {'scenes_per_iteration': 1}
+GRAPH_DEFAULTS: dict = {}
 
 
 def train_main(args, bag_topics) -> int:
