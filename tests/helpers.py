@@ -1,5 +1,6 @@
 """Helpers the ROS and student tests share: a tiny student, spinning until a condition holds,
-one torch thread, and an `opted graph` process interrupted while it drives."""
+one torch thread, the trainer tests' two hand scenes and log-replay labeller, and an `opted graph`
+process interrupted while it drives."""
 import contextlib
 import os
 import subprocess
@@ -16,6 +17,25 @@ def small_student(seed=0):
     torch.manual_seed(seed)
     return build_student(ltf_config(width=16, latent=32, hidden=64,
                                     camera=CameraSpec(width_px=64, height_px=32)))
+
+
+def two_hand_scenes(prefix: str, steps: int):
+    """Two hand scenes of `steps` log steps at different ego speeds (8 and 5 m/s, so states of
+    one are not mistaken for the other's), scene ids '<prefix>#a' and '<prefix>#b'."""
+    import dataclasses
+    from hand_scenes import scene_with
+    return [dataclasses.replace(scene_with([(30.0, 3.5, 0.0, 4.5, 2.0)], ego_speed=8.0,
+                                           steps=steps), scene_id=f'{prefix}#a'),
+            dataclasses.replace(scene_with([], ego_speed=5.0, steps=steps),
+                                scene_id=f'{prefix}#b')]
+
+
+def log_replay_labeller(scenes):
+    """A label service's labeller over `scenes`: Lambda driving the log's own actions."""
+    from opted_sim.bank import pack_scenes
+    from opted_sim.simulator import Simulator
+    from opted_teacher.lambda_labeller import Lambda, LogReplayTeacher, TeacherLabeller
+    return TeacherLabeller(Lambda(Simulator(pack_scenes(scenes), 1), LogReplayTeacher(), 40))
 
 
 def spin_until(executor, predicate, timeout_s=10.0):

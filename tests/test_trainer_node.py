@@ -3,7 +3,6 @@ label (the teacher's LabelState service for opted, the logged continuation for b
 the core's RolloutBuffer with exactly what the in-process `opted.collect` collects, updates the
 decoder between episodes and the student node drives on with the published weights; a teacher
 stopped mid-episode costs no pair; evaluation mode learns nothing; `opted graph --train`."""
-import dataclasses
 import json
 import os
 import subprocess
@@ -14,8 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from hand_scenes import scene_with
-from helpers import small_student, torch_threads
+from helpers import log_replay_labeller, small_student, torch_threads, two_hand_scenes
 
 pytestmark = pytest.mark.ros
 
@@ -30,18 +28,7 @@ def _one_thread():
 
 
 def _scenes():
-    return [dataclasses.replace(scene_with([(30.0, 3.5, 0.0, 4.5, 2.0)], ego_speed=8.0,
-                                           steps=STEPS), scene_id='trainer#a'),
-            dataclasses.replace(scene_with([], ego_speed=5.0, steps=STEPS),
-                                scene_id='trainer#b')]
-
-
-def _labeller(scenes):
-    """The label service's labeller: Lambda driving the log's own actions (LogReplayTeacher)."""
-    from opted_sim.bank import pack_scenes
-    from opted_sim.simulator import Simulator
-    from opted_teacher.lambda_labeller import Lambda, LogReplayTeacher, TeacherLabeller
-    return TeacherLabeller(Lambda(Simulator(pack_scenes(scenes), 1), LogReplayTeacher(), 40))
+    return two_hand_scenes('trainer', STEPS)
 
 
 def _graph(checkpoint, scenes, context, method='opted', run_dir=None, **parameters):
@@ -50,7 +37,7 @@ def _graph(checkpoint, scenes, context, method='opted', run_dir=None, **paramete
     from opted_trainer.opted import OptedConfig
     from opted_trainer.ros.graph import DrivingGraph
     config = OptedConfig(method=method, **CONFIG)
-    return DrivingGraph(checkpoint, scenes, 0, _labeller(scenes) if method == 'opted' else None,
+    return DrivingGraph(checkpoint, scenes, 0, log_replay_labeller(scenes) if method == 'opted' else None,
                         context=context, trainer=config, run_dir=run_dir,
                         trainer_parameters=[Parameter(k, value=v) for k, v in parameters.items()])
 

@@ -5,15 +5,13 @@ by group) and every group's student reloads the published weights; a group whose
 elsewhere is driven over ROS (its simulator's parameter services and ~/reset); `opted graph
 --train ... --groups 2` from the command line."""
 import csv
-import dataclasses
 import json
 
 import numpy as np
 import pytest
 import torch
 
-from hand_scenes import scene_with
-from helpers import torch_threads
+from helpers import log_replay_labeller, torch_threads, two_hand_scenes
 
 pytestmark = pytest.mark.ros
 
@@ -30,18 +28,7 @@ def _one_thread():
 
 
 def _scenes():
-    # different speeds: a sample of one group paired with the other's state would show
-    return [dataclasses.replace(scene_with([(30.0, 3.5, 0.0, 4.5, 2.0)], ego_speed=8.0,
-                                           steps=STEPS), scene_id='groups#a'),
-            dataclasses.replace(scene_with([], ego_speed=5.0, steps=STEPS),
-                                scene_id='groups#b')]
-
-
-def _labeller(scenes):
-    from opted_sim.bank import pack_scenes
-    from opted_sim.simulator import Simulator
-    from opted_teacher.lambda_labeller import Lambda, LogReplayTeacher, TeacherLabeller
-    return TeacherLabeller(Lambda(Simulator(pack_scenes(scenes), 1), LogReplayTeacher(), 40))
+    return two_hand_scenes('groups', STEPS)
 
 
 def _decoder(model):
@@ -74,7 +61,7 @@ def test_two_worker_groups_feed_one_trainer_and_both_students_reload(ros_context
     from opted_trainer.opted import OptedConfig
     from opted_trainer.ros.graph import DrivingGraph, WorkerGroup
     scenes = _scenes()
-    labeller = _labeller(scenes)
+    labeller = log_replay_labeller(scenes)
     graph = DrivingGraph(checkpoint, scenes, 0, labeller, context=ros_context,
                          trainer=OptedConfig(method='opted', **CONFIG), run_dir=tmp_path / 'run',
                          groups=GROUPS, remote_groups=('group1',) if remote else ())
