@@ -121,17 +121,22 @@ def phases_of(recordings: list[Recording], reports: list[dict]) -> list[tuple[st
     return phases
 
 
-def replay_run(bag_path: str | Path, scenes: str | None = None, out: str | Path | None = None
-               ) -> dict:
+def _bag(bag: str | Path | Bag) -> Bag:
+    """A bag already read, or read from its path."""
+    return bag if isinstance(bag, Bag) else read_bag(bag)
+
+
+def replay_run(bag_path: str | Path | Bag, scenes: str | None = None,
+               out: str | Path | None = None) -> dict:
     """Score every phase of a several-episode bag (`opted graph --train --bag`, `opted demo`) from
     the bag alone: {phase: metrics over its episodes}, as the graph's `evaluate_scenes` scores a
     set; with `out`, also metrics.json there."""
     from opted_sim.scenes.sources import load_scene_set
     from opted_trainer.episode import driven_of
-    bag = read_bag(bag_path)
+    bag = _bag(bag_path)
     recordings = recordings_of(bag)
     if not recordings:
-        raise ValueError(f'{bag_path}: no complete state (SceneState + EpisodeStatus of step 0)')
+        raise ValueError(f'{bag.path}: no complete state (SceneState + EpisodeStatus of step 0)')
     spec = scenes or bag.custom_data.get('opted.scenes')
     if spec in (None, 'given in process'):
         spec = 'womd:all'
@@ -191,12 +196,12 @@ def find_scene(scene_id: str, spec: str | None) -> Scene:
     raise ValueError(f"scene '{scene_id}' is not in the scene set '{spec or 'womd:all'}'")
 
 
-def replay(bag_path: str | Path, out: str | Path | None = None, scenes: str | None = None,
+def replay(bag_path: str | Path | Bag, out: str | Path | None = None, scenes: str | None = None,
            relabel: str | Path | None = None, video: bool = True) -> Replay:
-    bag = read_bag(bag_path)
+    bag = _bag(bag_path)
     recording = recording_of(bag)
     if recording.steps == 0:
-        raise ValueError(f'{bag_path}: no complete state (SceneState + EpisodeStatus of step 0)')
+        raise ValueError(f'{bag.path}: no complete state (SceneState + EpisodeStatus of step 0)')
     spec = scenes or bag.custom_data.get('opted.scenes')
     if spec == 'given in process':
         spec = None
@@ -401,9 +406,10 @@ def main(argv=None) -> int:
     folder = args.bag.parent if args.bag.is_file() else args.bag
     out = args.out or folder.with_name(folder.name + '-replay')
     try:
-        if len(recordings_of(read_bag(args.bag))) > 1:
-            return _main_run(args, out)
-        result = replay(args.bag, out, args.scenes, args.relabel, video=not args.no_video)
+        bag = read_bag(args.bag)                  # read once, for either kind of bag
+        if len(recordings_of(bag)) > 1:
+            return _main_run(args, bag, out)
+        result = replay(bag, out, args.scenes, args.relabel, video=not args.no_video)
     except (ValueError, FileNotFoundError) as exc:
         raise SystemExit(f'opted replay: {exc}') from None
     bag, recording = result.bag, result.recording
@@ -432,11 +438,11 @@ def main(argv=None) -> int:
     return 0
 
 
-def _main_run(args, out: Path) -> int:
+def _main_run(args, bag: Bag, out: Path) -> int:
     """A several-episode bag: the metrics of each phase (evaluation before, training, after)."""
     if args.relabel is not None:
         raise ValueError('--relabel takes a one-episode bag')
-    result = replay_run(args.bag, args.scenes, out)
+    result = replay_run(bag, args.scenes, out)
     print(f"{args.bag}: {result['episodes']} episodes replayed from the bag"
           + ('' if result['complete'] else ' (incomplete bag)'))
     for text in result['warnings']:
