@@ -58,15 +58,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def closed_loop_scores(checkpoints: dict[str, Path], spec: str) -> dict[str, dict]:
-    """Closed-loop metrics of each student on `spec`, through the renderer and the MPC."""
+def closed_loop_scores(checkpoints: dict[str, Path], scenes: list) -> dict[str, dict]:
+    """Closed-loop metrics of each student on these scenes, through the renderer and the MPC."""
     from opted_sim.bank import pack_scenes
     from opted_sim.closed_loop import drive, evaluate
     from opted_sim.render.rasterizer import Rasterizer
-    from opted_sim.scenes.sources import load_scene_set
     from opted_student.driver import CameraStudentDriver
     from opted_student.models import load_student
-    scenes = load_scene_set(spec)
     bank, renderer = pack_scenes(scenes), Rasterizer(scenes)
     out = {}
     for name, path in checkpoints.items():
@@ -81,13 +79,12 @@ def _rows(log_csv: Path) -> list[dict]:
         return [r for r in csv.DictReader(f) if r['mode'] == 'train']
 
 
-def plot_curve(log_csv: Path, png: Path) -> None:
-    """Per training episode: the label loss of the student's plans (before the update) and the
-    buffer loss before and after each update."""
+def plot_curve(rows: list[dict], png: Path) -> None:
+    """Per training episode (log.csv rows): the label loss of the student's plans (before the
+    update) and the buffer loss before and after each update."""
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
-    rows = _rows(log_csv)
     k = list(range(1, len(rows) + 1))
     fig, ax = plt.subplots(figsize=(7, 3.5))
     ax.plot(k, [float(r['loss']) for r in rows], '.-', label="episode's label loss (new states)")
@@ -153,9 +150,9 @@ def main(argv=None) -> int:
         raise SystemExit(f'opted demo: --epochs must be >= 1 (got {args.epochs})')
     out = args.out or REPO / 'runs' / 'demo' / datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%S')
     from opted_sim.scenes.sources import load_scene_set
-    for spec in (args.scenes, args.heldout, args.graph_eval):
-        if spec:
-            load_scene_set(spec)             # a bad scene set fails here, before ROS starts
+    # Loaded once here, so a bad scene set fails before ROS starts (the graph loads its own).
+    sets = {spec: load_scene_set(spec) for spec in (args.scenes, args.heldout, args.graph_eval)
+            if spec}
     started = time.perf_counter()
     print(f'OPTED through the ROS graph: {args.epochs} passes over {args.scenes}; run folder '
           f'{out}', flush=True)
@@ -173,7 +170,7 @@ def main(argv=None) -> int:
     if status:
         return status
     rows = _rows(out / 'log.csv')
-    if len(rows) < args.epochs * len(load_scene_set(args.scenes)) or \
+    if len(rows) < args.epochs * len(sets[args.scenes]) or \
             not (out / 'student.pt').is_file():
         print(f'opted demo: the graph run stopped after {len(rows)} training episodes; it '
               f'resumes with the same command and --out {out}')
@@ -188,10 +185,10 @@ def main(argv=None) -> int:
     for title, spec in (('training scenes', args.scenes), ('held-out scenes', args.heldout)):
         if spec:
             print(f'scoring base and fine-tuned students on {title} {spec} ...', flush=True)
-            scored[spec] = closed_loop_scores(students, spec)
+            scored[spec] = closed_loop_scores(students, sets[spec])
             table[f'{title.capitalize()} ({spec}), in process'] = scored[spec]
     metrics.write_json(out / 'scores.json', scored)
-    plot_curve(out / 'log.csv', out / 'curve.png')
+    plot_curve(rows, out / 'curve.png')
     plot_scores(table, out / 'scores.png')
     text = summary_markdown('scripts/opted demo ' + ' '.join(argv), table, rows,
                             time.perf_counter() - started, out)
