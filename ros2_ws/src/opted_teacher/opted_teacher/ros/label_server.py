@@ -102,12 +102,6 @@ def times_error(waypoint_times, max_waypoints: int, horizon_s: float) -> str:
     return ''
 
 
-def request_error(request: LabelState.Request, max_waypoints: int, horizon_s: float) -> str:
-    """Why `request` cannot be labelled ('' if it can): the first bad field and its value."""
-    return state_error(request.state) or times_error(request.waypoint_times, max_waypoints,
-                                                     horizon_s)
-
-
 # The TrackedObject field each PerceivedAgents field comes from, for error messages.
 _MSG_FIELD = {
     'ids': 'track_id', 'types': 'classification', 'probability': 'classification_probability',

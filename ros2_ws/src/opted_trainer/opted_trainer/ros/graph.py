@@ -801,7 +801,7 @@ def train_main(args, bag_topics) -> int:
     wall = sum(walls)
     print(f'{trainer.episodes_trained} training episodes ({states} labelled states this session, '
           f'{states / max(wall, 1e-9):.1f} states/s with labels and updates), '
-          f'{trainer.iteration} updates, {trainer.label_timeouts} label calls re-sent'
+          f'{trainer.iteration} updates, {trainer.label_timeouts} labels re-sent after a timeout'
           + (' (interrupted)' if interrupted else '')
           + f'; {time.perf_counter() - started:.0f} s in all')
     for key in ('before', 'after'):
