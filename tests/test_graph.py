@@ -1,7 +1,8 @@
 """The closed-loop driving graph over ROS 2: simulator, student and controller nodes in lockstep
 drive exactly as the in-process reference (closed_loop.drive with CameraStudentDriver), the
 simulator steps only on the command of its current state, the controller refuses bad plans
-with a safe command, and the student reloads its decoder from a topic."""
+with a safe command, and the student reloads its decoder from a topic (the decoder's bytes,
+refused naming why when they do not fit)."""
 import functools
 import math
 
@@ -223,10 +224,10 @@ def test_controller_rejects_a_nan_plan_with_a_safe_braking_command(ros_context):
 
 
 def test_student_node_plans_like_the_model_and_reloads_its_decoder(ros_context, checkpoint,
-                                                                   tmp_path):
+                                                                   capfd):
     from geometry_msgs.msg import AccelWithCovarianceStamped
     from nav_msgs.msg import Odometry
-    from opted_interfaces.msg import NavigationCommand, WaypointPlan
+    from opted_interfaces.msg import DecoderWeights, NavigationCommand, WaypointPlan
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.parameter import Parameter
@@ -234,14 +235,28 @@ def test_student_node_plans_like_the_model_and_reloads_its_decoder(ros_context, 
     from std_msgs.msg import Header, String
 
     from opted_sim.ros.sim_node import image_message
-    from opted_sim.ros.sync import LOCKSTEP_QOS
+    from opted_sim.render.camera import CameraSpec
+    from opted_sim.ros.sync import LATCHED_INPUT_QOS, LATCHED_QOS, LOCKSTEP_QOS
     from opted_sim.ros.vehicle_topics import vehicle_messages
-    from opted_student.models import measurements_to_tensors, save_student
+    from opted_student.models import (
+        architecture_json, build_student, decoder_state_bytes, ltf_config,
+        measurements_to_tensors, sha256_hex,
+    )
     from opted_student.observation import CameraObservation
     from opted_student.ros.student_node import StudentNode
 
     other = small_student(seed=1)
-    save_student(tmp_path / 'other.pt', other)
+    narrower = build_student(ltf_config(width=16, latent=32, hidden=32,
+                                        camera=CameraSpec(width_px=64, height_px=32)))
+
+    def weights(model, version, **fields):
+        data = decoder_state_bytes(model)
+        msg = DecoderWeights(version=version, student_config=architecture_json(model.config),
+                             sha256=sha256_hex(data), data=data)
+        for key, value in fields.items():
+            setattr(msg, key, value)
+        return msg
+
     student = StudentNode(context=ros_context, parameter_overrides=[
         Parameter('checkpoint', value=str(checkpoint))])
     peer = Node('student_peer', context=ros_context)
@@ -251,9 +266,12 @@ def test_student_node_plans_like_the_model_and_reloads_its_decoder(ros_context, 
                                       LOCKSTEP_QOS)
     command_pub = peer.create_publisher(NavigationCommand, '/student/input/navigation_command',
                                         LOCKSTEP_QOS)
-    weights_pub = peer.create_publisher(String, '/student/input/decoder_weights', LOCKSTEP_QOS)
-    plans = []
+    weights_pub = peer.create_publisher(DecoderWeights, '/student/input/decoder_weights',
+                                        LATCHED_QOS)
+    plans, loaded = [], []
     peer.create_subscription(WaypointPlan, '/student/output/plan', plans.append, LOCKSTEP_QOS)
+    peer.create_subscription(String, '/student/output/decoder_weights_loaded', loaded.append,
+                             LATCHED_INPUT_QOS)
     executor = SingleThreadedExecutor(context=ros_context)
     executor.add_node(student)
     executor.add_node(peer)
@@ -293,11 +311,30 @@ def test_student_node_plans_like_the_model_and_reloads_its_decoder(ros_context, 
         _spin_until(executor, lambda: len(plans) > 1, timeout_s=0.5)
         assert len(plans) == 1
 
-        weights_pub.publish(String(data=str(tmp_path / 'missing.pt')))
-        weights_pub.publish(String(data=str(tmp_path / 'other.pt')))
-        first = student.model.decoder[0].weight.detach().clone()
-        assert _spin_until(executor, lambda: not torch.equal(student.model.decoder[0].weight,
-                                                             first))
+        # Refused, each naming why, and the student keeps its decoder: a payload whose sha256
+        # is not the one sent, one of another architecture, and tensors of other shapes sent
+        # as if for this student (latched, depth 1: one at a time).
+        first = {k: v.clone() for k, v in student.model.state_dict().items()}
+        good = weights(other, 7)
+        bad = [weights(other, 4, sha256=sha256_hex(b'something else')),
+               weights(narrower, 5),
+               weights(narrower, 6, student_config=architecture_json(other.config))]
+        for n, msg in enumerate(bad, 1):
+            weights_pub.publish(msg)
+            assert _spin_until(executor, lambda: student.decoder_refusals == n), n
+        assert student.decoder_loads == 0 and not loaded
+        assert all(torch.equal(v, first[k]) for k, v in student.model.state_dict().items())
+        errors = capfd.readouterr().err
+        for version, reason in ((4, 'sha256 mismatch'),
+                                (5, 'a different student architecture: hidden 32 (this '
+                                    'student: 64)'),
+                                (6, 'tensor shapes differ: decoder.0.weight (32, 37)')):
+            assert f'decoder weights version {version} (' in errors and reason in errors, \
+                (version, errors)
+        weights_pub.publish(good)
+        assert _spin_until(executor, lambda: loaded)
+        assert [m.data for m in loaded] == [good.sha256] and student.decoder_loads == 1
+        assert student.decoder_version == 7
         observe(2)
         assert _spin_until(executor, lambda: len(plans) == 2)
         # The backbone stayed, the decoder is the other student's.

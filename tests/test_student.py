@@ -1,6 +1,6 @@
 """Camera students: the observation type, the navigation command, the frame history, open-loop
-samples from logs, the two models (shapes, determinism, frozen backbone, checkpoints) and that a
-few behaviour-cloning steps learn."""
+samples from logs, the two models (shapes, determinism, frozen backbone, checkpoints, the decoder
+as bytes and what a student refuses of them) and that a few behaviour-cloning steps learn."""
 import dataclasses
 import math
 import re
@@ -17,9 +17,10 @@ from opted_sim.render.rasterizer import Rasterizer
 from opted_sim.scenes.model import AgentLogs, AgentType
 from opted_sim.simulator import Simulator
 from opted_student.data import LogSamples, ade, constant_velocity, to_local
-from opted_student.models import (LTFStudent, VaVAMStudent, build_student, frames_to_tensor,
+from opted_student.models import (LTFStudent, VaVAMStudent, architecture_json, build_student,
+                                  decoder_state_bytes, frames_to_tensor, load_decoder_bytes,
                                   load_student, ltf_config, measurements_to_tensors, save_student,
-                                  vavam_config, weighted_l1)
+                                  sha256_hex, vavam_config, weighted_l1)
 from opted_student.observation import CameraObservation, Command, StudentObserver, \
     navigation_command
 
@@ -341,6 +342,84 @@ def test_loading_something_else_fails_naming_the_file(tmp_path):
         load_student(other)
     with pytest.raises(ValueError, match=re.escape(str(tmp_path / 'missing.pt'))):
         load_student(tmp_path / 'missing.pt')
+
+
+def _payload(model):
+    data = decoder_state_bytes(model)
+    return data, sha256_hex(data), architecture_json(model.config)
+
+
+@pytest.mark.parametrize('make', [ltf_config, vavam_config])
+def test_decoder_bytes_carry_exactly_the_decoder(make):
+    """What the trainer publishes: the decoder's tensors (not the perception modules: backbone,
+    VaVAM's speed head), which load bit-exact into a student of the same architecture."""
+    torch.manual_seed(1)
+    trained = build_student(make(**SMALL)).eval()
+    torch.manual_seed(2)
+    student = build_student(make(**SMALL)).eval()
+    perception = {k: v.clone() for k, v in student.state_dict().items() if student._perception(k)}
+    assert perception and not set(perception) & set(trained.decoder_state_dict())
+    load_decoder_bytes(student, *_payload(trained))
+    for key, value in student.state_dict().items():
+        assert torch.equal(value, perception[key] if key in perception
+                           else trained.state_dict()[key]), key
+    # ... so it plans as the trained decoder on its own perception (VaVAM's prior reads the
+    # speed head: the trainer's and the student's are the same one, both frozen from a checkpoint)
+    trained.load_state_dict(perception, strict=False)
+    obs = observation(2, student.config.frames)
+    with torch.inference_mode():
+        latent = student.encode(obs.frames)
+        assert torch.equal(student.plan(latent, *measurements_to_tensors(obs)),
+                           trained.plan(latent, *measurements_to_tensors(obs)))
+
+
+def test_a_decoder_payload_that_does_not_fit_is_refused_naming_why_and_changes_nothing():
+    torch.manual_seed(1)
+    sent = build_student(ltf_config(**SMALL))
+    student = build_student(ltf_config(**SMALL))
+    before = {k: v.clone() for k, v in student.state_dict().items()}
+    data, sha, config = _payload(sent)
+    narrower = build_student(ltf_config(**{**SMALL, 'hidden': 32}))
+    narrow, narrow_sha, narrow_config = _payload(narrower)
+    video = build_student(vavam_config(**SMALL))
+    flipped = bytearray(data)
+    flipped[len(data) // 2] ^= 0xFF
+
+    class Evil:
+        def __reduce__(self):
+            return (exec, ("raise SystemExit('unpickled')",))
+
+    import io
+    import pickle
+    evil = io.BytesIO()
+    torch.save({'decoder.0.weight': Evil()}, evil)
+    cases = [
+        ((bytes(flipped), sha, config), 'sha256 mismatch'),             # corrupted on the way
+        ((data, '', config), 'sha256 mismatch'),
+        ((data, sha, narrow_config), r'a different student architecture: hidden 32 \(this '
+                                     r'student: 64\)'),
+        ((narrow, narrow_sha, config), r'tensor shapes differ: decoder\.0\.weight \(32, 37\)'),
+        ((narrow, narrow_sha, narrow_config), 'different student architecture'),
+        ((_payload(video)[0], None, None), r"not this decoder's: missing \['decoder"),
+        ((b'not a payload', None, None), 'not a tensors-only torch.save'),
+        ((pickle.dumps(Evil()), None, None), 'not a tensors-only torch.save'),   # no pickle
+        ((evil.getvalue(), None, None), 'not a tensors-only torch.save'),
+        ((data, sha, '{"kind": "ltf"'), 'student_config is not JSON'),
+    ]
+    for (payload, digest, architecture), reason in cases:
+        with pytest.raises(ValueError, match=reason):
+            load_decoder_bytes(student, payload, digest, architecture)
+        assert all(torch.equal(v, before[k]) for k, v in student.state_dict().items()), reason
+    # a tensor's dtype is part of the fit too
+    state = {k: v.double() if k == 'decoder.4.bias' else v
+             for k, v in sent.decoder_state_dict().items()}
+    stream = io.BytesIO()
+    torch.save(state, stream)
+    with pytest.raises(ValueError, match=r'decoder\.4\.bias \(16,\) torch\.float64'):
+        load_decoder_bytes(student, stream.getvalue())
+    load_decoder_bytes(student, data, sha, config)                      # and the right one loads
+    assert all(torch.equal(student.state_dict()[k], v)
+               for k, v in sent.decoder_state_dict().items())
 
 
 # --- behaviour cloning learns --------------------------------------------------------------------

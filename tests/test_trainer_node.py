@@ -201,6 +201,62 @@ def test_a_teacher_stopped_mid_episode_costs_no_pair(ros_context, checkpoint, tm
     assert trainer.iteration == 1 and graph.student.decoder_loads == 1
 
 
+def test_the_weights_are_the_decoders_bytes_and_acknowledged_once_by_sha256(ros_context,
+                                                                          checkpoint, tmp_path):
+    """publish_weights sends the decoder itself (no path: a worker on another machine loads it)
+    and keeps student.pt for the run folder; a group's echo counts once per publication, one of
+    weights this trainer never sent (a previous run's, latched by a worker that outlived it) not
+    at all, and only the latest publication's echo ends `weights_pending`."""
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import String
+
+    from opted_student.models import (
+        architecture_json, decoder_state_bytes, load_decoder_bytes, load_student,
+    )
+    from opted_trainer.ros.trainer_node import TrainerNode
+    sent = []
+    trainer = TrainerNode(context=ros_context, parameter_overrides=[
+        Parameter('checkpoint', value=str(checkpoint)),
+        Parameter('run_dir', value=str(tmp_path / 'run')),
+        Parameter('groups', value=['group0', 'group1'])])
+    trainer.weights_pub.publish = sent.append
+    try:
+        assert not trainer.weights_pending
+        trainer.iteration = 1
+        trainer.publish_weights()
+        msg = sent[0]
+        assert msg.version == 1 and msg.student_config == architecture_json(trainer.model.config)
+        assert bytes(msg.data) == decoder_state_bytes(trainer.model)
+        student, _ = load_student(checkpoint)
+        load_decoder_bytes(student, msg.data, msg.sha256, msg.student_config)
+        assert (tmp_path / 'run' / 'student.pt').is_file() and trainer.weights_pending
+        g0, g1 = trainer.groups['group0'], trainer.groups['group1']
+        trainer._on_loaded(g0, String(data='0' * 64))           # not this trainer's
+        trainer._on_loaded(g0, String(data=msg.sha256))
+        trainer._on_loaded(g0, String(data=msg.sha256))         # again: counts once
+        assert g0.loaded == 1 and trainer.weights_pending       # group1 has not confirmed
+        trainer._on_loaded(g1, String(data=msg.sha256))
+        assert not trainer.weights_pending and trainer.weights_loaded == 1
+        # two quick updates: a student that only took the second confirms the latest
+        with torch.no_grad():
+            trainer.model.decoder[0].bias.add_(1.0)
+        trainer.iteration = 2
+        trainer.publish_weights()
+        with torch.no_grad():
+            trainer.model.decoder[0].bias.add_(1.0)
+        trainer.iteration = 3
+        trainer.publish_weights()
+        assert [m.version for m in sent] == [1, 2, 3] and len({m.sha256 for m in sent}) == 3
+        trainer._on_loaded(g0, String(data=sent[2].sha256))      # group0 skipped update 2
+        trainer._on_loaded(g1, String(data=sent[1].sha256))
+        assert trainer.weights_pending                           # group1 is one behind
+        trainer._on_loaded(g1, String(data=sent[2].sha256))
+        assert not trainer.weights_pending and trainer.weights_published == 3
+        assert (g0.loaded, g1.loaded, trainer.weights_loaded) == (2, 3, 2)
+    finally:
+        trainer.destroy_node()
+
+
 def test_evaluation_mode_scores_and_learns_nothing(ros_context, checkpoint, tmp_path):
     scenes = _scenes()
     run = tmp_path / 'run'

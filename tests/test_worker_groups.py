@@ -2,10 +2,18 @@
 and controller live in its own namespace (/group0, /group1), the trainer pairs every group's
 states with labels of that group's states only, puts all rollouts into its one buffer (tagged
 by group) and every group's student reloads the published weights; a group whose nodes run
-elsewhere is driven over ROS (its simulator's parameter services and ~/reset); `opted graph
+elsewhere is driven over ROS (its simulator's parameter services and ~/reset), also from a real
+second process (`opted graph --worker-group`) that shares no file with the run; `opted graph
 --train ... --groups 2` from the command line."""
 import csv
 import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -133,3 +141,70 @@ def test_graph_train_command_with_two_groups(checkpoint, tmp_path, monkeypatch):
     with pytest.raises(SystemExit, match='group2'):
         main(['--checkpoint', str(checkpoint), '--train', 'road', '--groups', '2',
               '--remote-group', 'group2', '--run-dir', str(tmp_path / 'other')])
+
+
+def test_a_worker_group_in_a_second_process_drives_its_episodes_with_the_sent_decoders(
+        checkpoint, tmp_path, monkeypatch):
+    """`opted graph --worker-group group1` in a process of its own, as on another machine: its
+    own copy of the student checkpoint and its own scene cache, no access to the run folder (the
+    decoders come as DecoderWeights bytes), and `opted graph --train road --groups 2
+    --remote-group group1` here: both groups' episodes are trained on, group1's driven by the
+    other process's simulator and student, which loads every update's decoder; Ctrl-C stops the
+    worker cleanly, exit status 0. Both processes share this run's ROS domain and LOCALHOST
+    discovery (conftest: the environment the worker inherits)."""
+    from opted_trainer.ros.graph import main
+    worker_dir = tmp_path / 'worker'
+    worker_dir.mkdir()
+    worker_checkpoint = shutil.copy(checkpoint, worker_dir / 'student.pt')
+    monkeypatch.setenv('OPTED_CACHE_DIR', str(tmp_path / 'cache'))
+    run = tmp_path / 'run'
+    scenes = ['--scenes', 'gen:target:2']
+    log = tmp_path / 'worker.log'
+    started = time.perf_counter()
+    with open(log, 'wb') as out:
+        worker = subprocess.Popen(
+            [sys.executable, '-m', 'opted_trainer.cli', 'graph', '--worker-group', 'group1',
+             '--train', 'road', '--checkpoint', str(worker_checkpoint), *scenes],
+            env={**os.environ, 'OPTED_CACHE_DIR': str(worker_dir / 'cache')}, cwd=worker_dir,
+            stdout=out, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 120.0
+        while 'waiting for `opted graph' not in log.read_text() and worker.poll() is None \
+                and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert worker.poll() is None and 'waiting for' in log.read_text(), log.read_text()
+        with torch_threads(1):
+            code = main(['--checkpoint', str(checkpoint), '--train', 'road', '--groups', '2',
+                         '--remote-group', 'group1', *scenes, '--episodes', '3',
+                         '--steps', '10', '--scenes-per-iteration', '1',
+                         '--updates-per-iteration', '3', '--batch', '16',
+                         '--run-dir', str(run)])
+        assert code == 0, log.read_text()
+        assert worker.poll() is None, log.read_text()          # still serving
+        worker.send_signal(signal.SIGINT)
+        returncode = worker.wait(timeout=30)
+    finally:
+        if worker.poll() is None:
+            worker.kill()
+            worker.wait()
+    wall = time.perf_counter() - started
+    text = log.read_text()
+    print(f'two processes, 3 episodes of 10 steps, 3 updates: {wall:.1f} s')
+    assert returncode == 0 and 'Traceback' not in text, text
+
+    rows = list(csv.DictReader(open(run / 'log.csv')))
+    # group0 (here) drove episodes 0 and 2 of the schedule, group1 (the worker) episode 1
+    assert sorted(r['group'] for r in rows if r['mode'] == 'train') == \
+        ['group0', 'group0', 'group1']
+    assert all(int(r['states']) == 10 for r in rows), rows
+    assert [r['iteration'] for r in rows] == ['1', '2', '3']
+    # ... its simulator applied the episode's 10 commands, and its student loaded the decoders
+    # sent as bytes (the last one, update 3's, before the run ended: the trainer waits for it)
+    report = re.search(r'worker group /group1: (\d+) commands applied in its last episode, '
+                       r'decoder weights loaded (\d+) times \(last: version (\d+)\); stopped',
+                       text)
+    assert report, text
+    commands, loads, version = map(int, report.groups())
+    assert commands == 10 and version == 3 and 1 <= loads <= 3, text
+    assert 'decoder weights version 3 loaded' in text and 'refused' not in text, text
+    assert not (worker_dir / 'run').exists() and not list(worker_dir.glob('*/student.pt'))

@@ -22,6 +22,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/TrackedObject.msg"
   "msg/TrackedObjects.msg"
   "msg/StateLabel.msg"
+  "msg/DecoderWeights.msg"
   "srv/LabelState.srv"
   "srv/LabelStates.srv"
   DEPENDENCIES builtin_interfaces std_msgs geometry_msgs

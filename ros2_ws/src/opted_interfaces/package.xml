@@ -4,7 +4,7 @@
   <name>opted_interfaces</name>
   <version>0.1.0</version>
   <description>Messages and services of OPTED-ROS that no standard ROS 2 interface covers:
-    synchronised scene state, waypoint plans, control commands, tracked objects and the teacher labelling service.</description>
+    synchronised scene state, waypoint plans, control commands, tracked objects, the trainer's decoder weights and the teacher labelling service.</description>
   <maintainer email="opted-ros@example.com">OPTED-ROS developers</maintainer>
   <license>Apache-2.0</license>
 

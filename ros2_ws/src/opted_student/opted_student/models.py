@@ -9,10 +9,18 @@
 Both expose `encode(frames) -> latent` (what a buffer caches when the backbone is frozen) and
 `plan(latent, speed, accel, command) -> waypoints (B, K, 2)` in metres, x forward, y left in
 `base_link`. Checkpoints are self-contained (config + tensors) and load with weights_only=True.
+
+The decoder alone travels as bytes (`decoder_state_bytes`, `load_decoder_bytes`): what the OPTED
+trainer publishes after an update (opted_interfaces/DecoderWeights) for students in other
+processes or on other machines; the receiving side loads it with weights_only=True only and
+refuses a payload whose hash, architecture or tensors do not match, its model left unchanged.
 """
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import io
+import json
 import math
 from dataclasses import dataclass, field
 
@@ -141,6 +149,11 @@ class _Student(nn.Module):
     @property
     def decoder_parameters(self):
         return [p for n, p in self.named_parameters() if not self._perception(n)]
+
+    def decoder_state_dict(self) -> dict[str, torch.Tensor]:
+        """The state dict's entries outside the perception modules: the decoder's parameters and
+        buffers (what OPTED trains and a student loads from the trainer; `decoder_state_bytes`)."""
+        return {k: v for k, v in self.state_dict().items() if not self._perception(k)}
 
     def forward(self, obs: CameraObservation) -> torch.Tensor:
         """(B, K, 2) waypoints in metres."""
@@ -328,3 +341,80 @@ def load_student(path) -> tuple[_Student, dict]:
     model.load_state_dict(payload['state_dict'])
     model.eval()
     return model, payload
+
+
+# ------------------------------------------------------------------------- the decoder as bytes
+def architecture_json(config: StudentConfig) -> str:
+    """The student's architecture (its whole StudentConfig) as canonical JSON: what a decoder
+    payload says it was trained for (DecoderWeights.student_config)."""
+    return json.dumps(dataclasses.asdict(config), sort_keys=True, separators=(',', ':'))
+
+
+def sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def decoder_state_bytes(model: _Student) -> bytes:
+    """The decoder's tensors (`decoder_state_dict`) serialised with torch.save: a payload
+    `load_decoder_bytes` reads with weights_only=True."""
+    stream = io.BytesIO()
+    torch.save({k: v.detach().cpu() for k, v in model.decoder_state_dict().items()}, stream)
+    return stream.getvalue()
+
+
+def _differences(ours: dict, theirs: dict, prefix: str = '') -> list[str]:
+    out = []
+    for key in sorted(set(ours) | set(theirs)):
+        a, b = ours.get(key, '<missing>'), theirs.get(key, '<missing>')
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differences(a, b, f'{prefix}{key}.')
+        elif a != b:
+            out.append(f'{prefix}{key} {b!r} (this student: {a!r})')
+    return out
+
+
+def load_decoder_bytes(model: _Student, data: bytes, sha256: str | None = None,
+                       student_config: str | None = None) -> None:
+    """Load a `decoder_state_bytes` payload into `model`'s decoder (the perception modules stay).
+
+    sha256: the payload's hex SHA-256 as sent (checked when given); student_config: the sender's
+    `architecture_json` (checked when given: it must be this student's). The payload is read with
+    torch.load(weights_only=True) only, and must hold exactly the decoder's tensors, each of this
+    model's shape and dtype. Anything else raises a ValueError naming what is wrong, and the model
+    is left unchanged."""
+    data = bytes(data)
+    if sha256 is not None and sha256_hex(data).lower() != sha256.strip().lower():
+        raise ValueError(f'sha256 mismatch: the {len(data)} bytes hash to {sha256_hex(data)}, '
+                         f'the sender says {sha256 or "(empty)"}')
+    if student_config is not None:
+        try:
+            theirs = json.loads(student_config)
+        except ValueError as exc:
+            raise ValueError(f'student_config is not JSON: {exc}') from None
+        ours = dataclasses.asdict(model.config)
+        if not isinstance(theirs, dict):
+            raise ValueError(f'student_config is not a StudentConfig object: {student_config!r}')
+        if theirs != json.loads(json.dumps(ours)):
+            diff = _differences(json.loads(json.dumps(ours)), theirs)
+            raise ValueError('a different student architecture: ' + '; '.join(diff))
+    try:
+        state = torch.load(io.BytesIO(data), map_location='cpu', weights_only=True)
+    except Exception as exc:         # malformed bytes fail anywhere in the (safe) unpickler
+        first = (str(exc).splitlines() or [''])[0][:200]
+        raise ValueError(f'payload of {len(data)} bytes is not a tensors-only torch.save: '
+                         f'{type(exc).__name__}: {first}') from None
+    if not isinstance(state, dict) or not all(
+            isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()):
+        raise ValueError(f'payload is a {type(state).__name__}, not a state dict of tensors')
+    expected = model.decoder_state_dict()
+    missing, unexpected = sorted(set(expected) - set(state)), sorted(set(state) - set(expected))
+    if missing or unexpected:
+        raise ValueError('the tensors are not this decoder\'s:'
+                         + (f' missing {missing}' if missing else '')
+                         + (f' unexpected {unexpected}' if unexpected else ''))
+    wrong = [f'{k} {tuple(v.shape)} {v.dtype} (this decoder: {tuple(expected[k].shape)} '
+             f'{expected[k].dtype})' for k, v in state.items()
+             if v.shape != expected[k].shape or v.dtype != expected[k].dtype]
+    if wrong:
+        raise ValueError('tensor shapes differ: ' + '; '.join(wrong))
+    model.load_state_dict(state, strict=False)

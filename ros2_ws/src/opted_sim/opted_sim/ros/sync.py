@@ -9,10 +9,19 @@ from collections import OrderedDict
 from typing import Callable, Sequence
 
 from builtin_interfaces.msg import Time
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 # Every topic of the lockstep graph: a dropped message would stall or skip a step.
 LOCKSTEP_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+# State that a node joining later needs at once (the trainer's current decoder weights, a
+# student's acknowledgement of them): the publisher keeps its last message for late subscribers
+# (reliable, transient local, depth 1: one decoder payload of ~0.6 MB held, not a history).
+LATCHED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Their subscriptions: the last message on joining, then every one in order (depth 10: messages
+# that arrive while the node is busy wait for it instead of replacing each other).
+LATCHED_INPUT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                               durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def stamp_ns(stamp: Time) -> int:

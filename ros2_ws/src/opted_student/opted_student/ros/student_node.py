@@ -8,11 +8,17 @@ twist.linear.x), `~/input/acceleration` (geometry_msgs/AccelWithCovarianceStampe
 (opted_interfaces/WaypointPlan, frame `base_link`, stamped with the observation's stamp).
 `~/output/sample` (opted_interfaces/StudentSample, same stamp): the backbone latent, speed,
 acceleration and command the decoder read and the plan, per observation (what the OPTED trainer
-pairs with the state's label). `~/input/decoder_weights` (std_msgs/String: path of a student
-checkpoint of the same architecture) replaces the planning decoder's weights between two steps
-(a callback between two observations: no step is dropped); after a successful load the path is
-echoed on `~/output/decoder_weights_loaded` (std_msgs/String), so the sender knows which
-weights drive from the next observation on.
+pairs with the state's label). `~/input/decoder_weights` (opted_interfaces/DecoderWeights: the
+decoder's tensors as bytes, with the trainer's version, the architecture they are for and their
+sha256) replaces the planning decoder's weights between two steps (a callback between two
+observations: no step is dropped). The payload is read with torch.load(weights_only=True) only
+(`opted_student.models.load_decoder_bytes`); a wrong sha256, another architecture or a tensor
+name or shape that is not this decoder's is refused with an error naming it, and the student
+drives on with the weights it had. After a successful load the payload's sha256 is echoed on
+`~/output/decoder_weights_loaded` (std_msgs/String), so the sender knows which weights drive
+from the next observation on. Both weight topics are latched (QoS reliable, transient local,
+`LATCHED_QOS`): a student that starts after the trainer's last update gets the current decoder
+on joining, and a trainer that subscribes late still gets the last acknowledgement.
 
 The frame history of a video student is `FrameHistory` (what StudentObserver uses); an
 observation stamped before the previous one starts a new episode (the history restarts); one
@@ -26,7 +32,9 @@ import numpy as np
 import torch
 from geometry_msgs.msg import AccelWithCovarianceStamped
 from nav_msgs.msg import Odometry
-from opted_interfaces.msg import NavigationCommand, StudentSample, Waypoint, WaypointPlan
+from opted_interfaces.msg import (
+    DecoderWeights, NavigationCommand, StudentSample, Waypoint, WaypointPlan,
+)
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
@@ -35,9 +43,11 @@ from opted_sim.paths import repo_root
 from opted_sim.render.camera import CameraSpec
 from opted_sim.ros.lifecycle import run_node
 from opted_sim.ros.params import declare_config
-from opted_sim.ros.sync import LOCKSTEP_QOS, StampSync, time_from_ns
+from opted_sim.ros.sync import (
+    LATCHED_INPUT_QOS, LATCHED_QOS, LOCKSTEP_QOS, StampSync, time_from_ns,
+)
 from opted_sim.ros.vehicle_topics import BASE_LINK, read_speed_accel
-from opted_student.models import load_student, measurements_to_tensors
+from opted_student.models import load_decoder_bytes, load_student, measurements_to_tensors
 from opted_student.observation import CameraObservation, Command, FrameHistory
 
 DEFAULT_CHECKPOINT = repo_root() / 'checkpoints' / 'student-ltf' / 'student.pt'
@@ -83,17 +93,20 @@ class StudentNode(Node):
                                  self.sync.callback('acceleration'), LOCKSTEP_QOS)
         self.create_subscription(NavigationCommand, '~/input/navigation_command',
                                  self.sync.callback('navigation_command'), LOCKSTEP_QOS)
-        self.create_subscription(String, '~/input/decoder_weights', self._on_decoder_weights,
-                                 LOCKSTEP_QOS)
+        self.create_subscription(DecoderWeights, '~/input/decoder_weights',
+                                 self._on_decoder_weights, LATCHED_INPUT_QOS)
         self.plan_pub = self.create_publisher(WaypointPlan, '~/output/plan', LOCKSTEP_QOS)
         self.sample_pub = self.create_publisher(StudentSample, '~/output/sample', LOCKSTEP_QOS)
         self.loaded_pub = self.create_publisher(String, '~/output/decoder_weights_loaded',
-                                                LOCKSTEP_QOS)
+                                                LATCHED_QOS)
         self.last_stamp_ns: int | None = None
         self.last_plan: WaypointPlan | None = None
         self.last_sample: StudentSample | None = None
         self.observations = 0
         self.decoder_loads = 0
+        self.decoder_refusals = 0
+        self.decoder_version: int | None = None     # the trainer's, of the weights loaded last
+        self.decoder_sha256 = ''
         self.get_logger().info(f'{cfg.kind} student from {self.settings.checkpoint}, cameras '
                                f'{[c.name for c in self.cameras]}')
 
@@ -139,21 +152,24 @@ class StudentNode(Node):
         self.sample_pub.publish(sample)       # before the plan: the trainer holds it when the
         self.plan_pub.publish(msg)            # plan moves the controller (and the simulator)
 
-    def _on_decoder_weights(self, msg: String):
-        """Load the decoder (everything but the backbone) of a checkpoint of the same student."""
+    def _on_decoder_weights(self, msg: DecoderWeights):
+        """Load the decoder (everything but the perception modules) the trainer sent, or refuse
+        it naming why and drive on with the current one."""
         try:
-            other, _ = load_student(msg.data)
-            if other.config != self.model.config:
-                raise ValueError(f'{msg.data}: a different student ({other.config}) than '
-                                 f'{self.model.config}')
+            load_decoder_bytes(self.model, msg.data, msg.sha256, msg.student_config)
         except ValueError as exc:
-            self.get_logger().error(f'decoder weights not loaded: {exc}')
+            self.decoder_refusals += 1
+            self.get_logger().error(
+                f'decoder weights version {msg.version} ({len(msg.data)} bytes) refused, '
+                'driving on with the weights loaded '
+                + (f'before (version {self.decoder_version})' if self.decoder_version is not None
+                   else f'from {self.settings.checkpoint}') + f': {exc}')
             return
-        decoder = {k: v for k, v in other.state_dict().items() if not k.startswith('backbone.')}
-        self.model.load_state_dict(decoder, strict=False)
         self.decoder_loads += 1
-        self.get_logger().info(f'decoder weights loaded from {msg.data}')
-        self.loaded_pub.publish(String(data=msg.data))
+        self.decoder_version, self.decoder_sha256 = int(msg.version), msg.sha256
+        self.get_logger().info(f'decoder weights version {msg.version} loaded '
+                               f'({len(msg.data)} bytes, sha256 {msg.sha256[:12]})')
+        self.loaded_pub.publish(String(data=msg.sha256))
 
 
 def main(args=None):

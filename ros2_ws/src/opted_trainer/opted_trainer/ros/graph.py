@@ -27,7 +27,10 @@ schedule, the groups drive at the same time, and every group's student reloads e
 `--remote-group NAME` says a group's nodes run in another process, `opted graph --worker-group
 NAME` (this machine or another on the ROS domain), which this graph drives over ROS: the
 simulator's parameter services set the episode (scene_index, max_episode_steps, follow_log) and
-its `~/reset` starts it.
+its `~/reset` starts it. The trainer sends the decoder itself (DecoderWeights, bytes; latched, so
+a student that subscribes after an update gets the current one), so the worker's machine needs
+no access to the run folder; an episode starts only once every group's student has confirmed
+the latest weights.
 """
 from __future__ import annotations
 
@@ -108,9 +111,9 @@ class WorkerGroup:
     """One rollout worker group: the simulator, the camera student and the MPC controller in
     namespace `name` ('': the root namespace, the names of the single group). The group's topics
     stay inside it (relative remaps, and its own `<name>/clock`); towards the trainer its student
-    reloads from `/trainer/output/decoder_weights`, and with RoaD its controller tracks
-    `/trainer/output/<name>/plan`. `opted graph --worker-group NAME` runs one in a process of
-    its own; DrivingGraph builds the local ones on its executor."""
+    reloads from `/trainer/output/decoder_weights` (DecoderWeights, the decoder as bytes), and
+    with RoaD its controller tracks `/trainer/output/<name>/plan`. `opted graph --worker-group
+    NAME` runs one in a process of its own; DrivingGraph builds the local ones on its executor."""
 
     def __init__(self, name: str, checkpoint: str | Path, scenes: str | Sequence[Scene],
                  scene_index: int = 0, context=None, sim_parameters: Sequence[Parameter] = (),
@@ -438,8 +441,14 @@ class DrivingGraph:
         if trainer is not None and trainer.iteration and not trainer.weights_published:
             # resumed: the students start from the checkpoint, the trainer from its last update
             trainer.publish_weights()
+        if trainer is not None and trainer.weights_pending:
+            # no episode on older weights (resumed: the decoder the trainer resumed with)
             if not self._spin_until(lambda: not trainer.weights_pending, 30.0):
-                raise RuntimeError('the students did not load the resumed decoder within 30 s')
+                late = [g.name or 'student' for g in trainer.groups.values()
+                        if trainer.weights_sha256 not in g.confirmed]
+                raise RuntimeError(f'the students of {late} did not confirm the decoder of '
+                                   f'update {trainer.iteration} within 30 s (refused? see '
+                                   'their log)')
         finished = trainer.episodes_finished if trainer is not None else 0
         # What exists now (scenes, models, compiled kernels) lives for the whole run: freeze it out
         # of the cyclic collector, whose full passes over it stalled a real-time step by ~80 ms
@@ -479,10 +488,11 @@ class DrivingGraph:
                         watch(r)
                 return trainer.episodes_finished >= finished + len(ended) and trainer.idle
             if not self._spin_until(finished_episodes, trainer_wait_s):
+                weights = 'not yet loaded (refused? see the students\' log)' \
+                    if trainer.weights_pending else 'loaded'
                 raise RuntimeError(
                     f'the trainer did not finish the episodes within {trainer_wait_s} s '
-                    f'({len(trainer.labels)} labels outstanding, weights '
-                    f'{"not yet loaded" if trainer.weights_pending else "loaded"})')
+                    f'({len(trainer.labels)} labels outstanding, weights {weights})')
             # the students' plans of the last states, before the next episodes' recordings
             self._spin_until(lambda: all(r.steps - 1 in r.plans for r in ended), 2.0)
         self.drain()
@@ -848,6 +858,10 @@ def worker_main(args) -> int:
         lambda: WorkerGroup(name, args.checkpoint, scenes, method=args.train), serve,
         args.network)
     if group is not None:
+        student = group.student
         print(f'worker group /{name}: {group.sim.commands_applied} commands applied in its '
-              'last episode; stopped')
+              f'last episode, decoder weights loaded {student.decoder_loads} times'
+              + (f' (last: version {student.decoder_version})' if student.decoder_loads else '')
+              + (f', {student.decoder_refusals} refused' if student.decoder_refusals else '')
+              + '; stopped')
     return 0

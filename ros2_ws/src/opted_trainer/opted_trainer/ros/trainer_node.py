@@ -28,12 +28,15 @@ Episodes. When an episode's done state has come and all its labels are in, its r
 into the RolloutBuffer (`mode` train; the mode in force when the episode began counts); every
 `opted.scenes_per_iteration` episodes, and after the run's last (`episodes`), the core's
 `update` trains the decoder, the student is
-saved to `<run_dir>/student.pt` (save_student, atomic) and that path is published on
-`~/output/decoder_weights`; the student node loads the decoder between two steps and echoes the
-path on its `decoder_weights_loaded` topic (`weights_pending` until then). Mode `eval`: the
-same pairing and labels, the episode's metrics only; no buffer, no update, no weights. Each
-finished episode's metrics go to `~/output/episode` (std_msgs/String, one JSON object) and a
-row of `<run_dir>/log.csv`.
+saved to `<run_dir>/student.pt` (save_student, atomic: the run folder's result and what a resumed
+run starts from) and the decoder itself, as bytes, is published on `~/output/decoder_weights`
+(opted_interfaces/DecoderWeights: `decoder_state_bytes`, the update count as `version`, the
+student's architecture and the payload's sha256; no shared file system needed, so a worker group
+may run on another machine). The student node checks and loads it between two steps and echoes
+its sha256 on its `decoder_weights_loaded` topic; `weights_pending` until every group's student
+has echoed the latest one. Mode `eval`: the same pairing and labels, the episode's metrics only;
+no buffer, no update, no weights. Each finished episode's metrics go to `~/output/episode`
+(std_msgs/String, one JSON object) and a row of `<run_dir>/log.csv`.
 
 RoaD executes its recovery: with `opted.method` road the controller tracks `~/output/plan`
 (the recovery plan where the student's plan left the log by more than `opted.road_threshold_m`,
@@ -48,8 +51,8 @@ their own namespace, possibly in other processes or on other machines) may feed 
 its own acknowledgement of the weights. Every group's rollouts go into the one buffer, tagged
 with their group, scene and episode (`RolloutBuffer.tags`); the updates follow every
 `opted.scenes_per_iteration` episodes of any group, and the one `~/output/decoder_weights` goes to
-every group's student (`weights_pending` until all of them have confirmed). The default, `['']`,
-is the single group with the plain `~/input/<topic>` names.
+every group's student (`weights_pending` until all of them have confirmed the latest). The
+default, `['']`, is the single group with the plain `~/input/<topic>` names.
 
 Resuming. With a run folder, the trainer saves after every finished episode, atomically,
 `<run_dir>/checkpoint.pt`: the decoder, the optimiser, the buffer (with its tags), the minibatch
@@ -60,11 +63,23 @@ naming the difference), rewrites log.csv from the history it resumed (a row writ
 last save is dropped, so every episode is logged once) and, once `publish_weights` is called,
 sends the students the decoder it resumed with.
 
-Topics (QoS reliable, volatile, depth 10), per group (`<g>/` left out for the group ''): inputs
-`~/input/<g>/sample` (StudentSample), `~/input/<g>/scene_state` (SceneState),
-`~/input/<g>/episode_status` (EpisodeStatus), `~/input/<g>/decoder_weights_loaded`
-(std_msgs/String); outputs `~/output/<g>/plan` (WaypointPlan); for all groups
-`~/output/decoder_weights` (std_msgs/String, path), `~/output/episode` (std_msgs/String).
+Acknowledgements. The weights and the acknowledgements are latched (QoS reliable, transient
+local, depth 1 at the publisher): a student that joins after an update (a worker group started
+late) gets the current decoder at once, and its echo reaches the trainer even when the trainer's
+subscription matches after it was sent. An echo counts by sha256, once per group and
+publication: one for weights this trainer did not publish (a previous run's, latched by a worker
+that outlived it) is ignored, a repeated one (a restarted student taking the latched weights
+again) counts nothing, and a student that only ever took the latest of two quick updates
+confirms the latest (what `weights_pending` waits for). The echo names weights, not a student
+process: a group restarted after it had confirmed the latest update is taken for confirmed
+before its new student has loaded the latched weights.
+
+Topics, per group (`<g>/` left out for the group ''): inputs `~/input/<g>/sample`
+(StudentSample), `~/input/<g>/scene_state` (SceneState), `~/input/<g>/episode_status`
+(EpisodeStatus), `~/input/<g>/decoder_weights_loaded` (std_msgs/String: the sha256 of the
+weights the group's student loaded; latched); outputs `~/output/<g>/plan` (WaypointPlan); for
+all groups `~/output/decoder_weights` (opted_interfaces/DecoderWeights; latched),
+`~/output/episode` (std_msgs/String). QoS reliable, volatile, depth 10 unless latched.
 Service client: `label_service` (default `/teacher/label_states`, LabelStates, opted only).
 Parameters: TrainerNodeConfig below and `opted.*` (OptedConfig); `mode` may be set while running.
 """
@@ -84,7 +99,7 @@ from typing import Sequence
 import numpy as np
 import torch
 from opted_interfaces.msg import (
-    EpisodeStatus, SceneState, StateLabel, StudentSample, Waypoint, WaypointPlan,
+    DecoderWeights, EpisodeStatus, SceneState, StateLabel, StudentSample, Waypoint, WaypointPlan,
 )
 from opted_interfaces.srv import LabelStates
 from rcl_interfaces.msg import SetParametersResult
@@ -96,9 +111,11 @@ from opted_sim.atomic import write_atomic, write_text_atomic
 from opted_sim.paths import repo_root
 from opted_sim.ros.lifecycle import run_node
 from opted_sim.ros.params import declare_config
-from opted_sim.ros.sync import LOCKSTEP_QOS, StampSync
+from opted_sim.ros.sync import LATCHED_INPUT_QOS, LATCHED_QOS, LOCKSTEP_QOS, StampSync
 from opted_sim.scenes.model import Scene
-from opted_student.models import load_student, save_student
+from opted_student.models import (
+    architecture_json, decoder_state_bytes, load_student, save_student, sha256_hex,
+)
 from opted_trainer.opted import (
     OptedConfig, RolloutBuffer, buffer_loss, decoder_optimiser, episode_rollout, logged_targets,
     rollouts_loss, update,
@@ -185,7 +202,8 @@ class _Group:
     sync: StampSync
     plan_pub: object = None
     current: _Episode | None = None
-    loaded: int = 0                                  # weights its student confirmed loading
+    loaded: int = 0                                  # publications its student confirmed
+    confirmed: set = field(default_factory=set)      # ... by their sha256
 
 
 @dataclass(eq=False)
@@ -246,11 +264,12 @@ class TrainerNode(Node):
             self.create_subscription(EpisodeStatus, topic + 'episode_status',
                                      group.sync.callback('episode_status'), LOCKSTEP_QOS)
             self.create_subscription(String, topic + 'decoder_weights_loaded',
-                                     lambda msg, g=group: self._on_loaded(g), LOCKSTEP_QOS)
+                                     lambda msg, g=group: self._on_loaded(g, msg),
+                                     LATCHED_INPUT_QOS)
             group.plan_pub = self.create_publisher(
                 WaypointPlan, f'~/output/{group_topic(name, "plan")}', LOCKSTEP_QOS)
-        self.weights_pub = self.create_publisher(String, '~/output/decoder_weights',
-                                                 LOCKSTEP_QOS)
+        self.weights_pub = self.create_publisher(DecoderWeights, '~/output/decoder_weights',
+                                                 LATCHED_QOS)
         self.episode_pub = self.create_publisher(String, '~/output/episode', LOCKSTEP_QOS)
         self.client = self.create_client(LabelStates, self.settings.label_service) \
             if self.config.method == 'opted' else None
@@ -267,6 +286,8 @@ class TrainerNode(Node):
         self.trained = dict.fromkeys(self.groups, 0)  # training episodes finished per group
         self.iteration = 0
         self.weights_published = 0
+        self.published: dict[str, int] = {}   # sha256 -> version, of the weights published
+        self.weights_sha256 = ''              # ... the latest
         self.label_calls = 0
         self.label_timeouts = 0
         self.history: list[dict] = []
@@ -304,13 +325,15 @@ class TrainerNode(Node):
 
     @property
     def weights_loaded(self) -> int:
-        """Published weights every group's student has confirmed loading."""
+        """Publications every group's student has confirmed loading (one the next superseded
+        before a student took it may stay unconfirmed)."""
         return min(g.loaded for g in self.groups.values())
 
     @property
     def weights_pending(self) -> bool:
-        """Published weights some group's student has not confirmed loading."""
-        return self.weights_loaded < self.weights_published
+        """Some group's student has not confirmed loading the latest weights published."""
+        return bool(self.weights_published) and any(
+            self.weights_sha256 not in g.confirmed for g in self.groups.values())
 
     @property
     def idle(self) -> bool:
@@ -331,8 +354,15 @@ class TrainerNode(Node):
                 self.mode = p.value
         return SetParametersResult(successful=True)
 
-    def _on_loaded(self, group: _Group):
-        group.loaded += 1
+    def _on_loaded(self, group: _Group, msg: String):
+        """A student's echo of the sha256 it loaded: counted once per group and publication."""
+        sha = msg.data
+        if sha not in self.published:
+            self.get_logger().info(f'{group_topic(group.name, "student")} confirmed weights '
+                                   f'{sha[:12]} this trainer did not publish: ignored')
+        elif sha not in group.confirmed:
+            group.confirmed.add(sha)
+            group.loaded += 1
 
     # ---------------------------------------------------------------------------- pairing
     def _on_state(self, name: str, stamp: int, msgs: dict):
@@ -581,14 +611,20 @@ class TrainerNode(Node):
                 'buffer_states': self.buffer.states}
 
     def publish_weights(self):
-        """Save the student to `<run_dir>/student.pt` and send every group's student its path
-        (after each update; the graph calls it once more on resuming, for the new students)."""
-        path = self.run_dir / 'student.pt'
-        save_student(path, self.model, {
+        """Save the student to `<run_dir>/student.pt` and send every group's student the decoder
+        (DecoderWeights, version = the update count; after each update, and once more when the
+        graph starts on a resumed run, for the new students)."""
+        save_student(self.run_dir / 'student.pt', self.model, {
             'finetuned_from': self.settings.checkpoint, 'method': self.config.method,
             'episodes': self.episodes_trained, 'iteration': self.iteration})
+        data = decoder_state_bytes(self.model)
+        msg = DecoderWeights(version=self.iteration, student_config=architecture_json(
+            self.model.config), sha256=sha256_hex(data), data=data)
+        msg.header.stamp = self.get_clock().now().to_msg()
         self.weights_published += 1
-        self.weights_pub.publish(String(data=str(path)))
+        self.published[msg.sha256] = self.iteration
+        self.weights_sha256 = msg.sha256
+        self.weights_pub.publish(msg)
 
     # ---------------------------------------------------------------------------- resuming
     def _settings(self) -> dict:
