@@ -131,6 +131,50 @@ def test_opted_through_the_graph_pairs_every_state_learns_and_the_student_reload
     assert len(rows) == 3 and rows[0].startswith('episode,mode,scene_id,states')
 
 
+def test_with_the_shipped_teacher_and_student_a_real_episode_collects_what_the_core_does(
+        ros_context, tmp_path):
+    """The hand-scene tests use a log-replay teacher that ignores its observation; here the
+    shipped attention teacher labels a real WOMD ego-episode through the label service (its
+    observation rebuilt from the SceneState message, labels batched over time steps) and the
+    shipped LTF student drives it: the buffer holds what the in-process core collects with the
+    same checkpoints (one scene, so the same network batch sizes in the student)."""
+    from pathlib import Path
+
+    from opted_sim.scenes.womd import load_womd_file
+    from opted_trainer.opted import OptedConfig
+    from opted_trainer.ros.graph import DEFAULT_TEACHER, DrivingGraph
+    root = Path(__file__).resolve().parents[1]
+    student = root / 'checkpoints' / 'student-ltf' / 'student.pt'
+    scene = load_womd_file(root / 'data' / 'womd' / 'tfrecord-00000-of-01000_4.json.gz')[0]
+    config = OptedConfig(method='opted')
+    graph = DrivingGraph(student, [scene], 0, DEFAULT_TEACHER, context=ros_context,
+                         trainer=config, run_dir=tmp_path / 'run')
+    try:
+        recording = graph.drive(0, 'train')
+    finally:
+        graph.close()
+    assert recording.done and graph.trainer.history[0]['unlabelled'] == 0
+
+    from opted_sim.bank import pack_scenes
+    from opted_sim.render.rasterizer import Rasterizer
+    from opted_student.driver import CameraStudentDriver
+    from opted_student.models import load_student
+    from opted_teacher.lambda_labeller import lambda_from_checkpoint
+    from opted_trainer.opted import collect
+    model, _ = load_student(student)
+    bank = pack_scenes([scene])
+    rollouts, _ = collect(CameraStudentDriver(model, Rasterizer([scene])),
+                          lambda_from_checkpoint(DEFAULT_TEACHER, bank, config.label_horizon_steps),
+                          bank, np.array([0]), config)
+    ours, reference = graph.trainer.buffer.rollouts[0], rollouts[0]
+    assert len(ours['latent']) == len(reference['latent']) == recording.steps - 1
+    for key in ('latent', 'speed', 'accel', 'command', 'valid'):
+        assert torch.equal(ours[key], reference[key]), key
+    # the teacher's network on 128 states at once vs one: float32 rounding through 40 steps
+    torch.testing.assert_close(ours['target'], reference['target'], rtol=0, atol=1e-3)
+    assert float(reference['target'].abs().max()) > 10.0          # the car really moves
+
+
 @pytest.mark.parametrize('method', ['bc', 'road'])
 def test_baselines_through_the_graph_collect_what_the_core_collects(ros_context, checkpoint,
                                                                     tmp_path, method):

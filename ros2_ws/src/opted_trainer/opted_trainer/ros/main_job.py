@@ -12,7 +12,9 @@ ROS 2 graph on shipped real scenes, scored before and after, with the bag, a tab
 2. The base and the fine-tuned student are scored closed loop on the training scenes and on
    held-out real episodes (`--heldout`, the test split, never trained or tuned on) with the same
    cores in process (closed_loop.drive; the graph drives a scene identically to 1e-6 m,
-   tests/test_graph.py, and in process it is several times faster).
+   tests/test_graph.py, and in process it is several times faster). The graph keeps one core
+   busy, so the base student is scored in a second process while it trains, and the fine-tuned
+   one on both scene sets at once after it.
 3. The run folder (`--out`, default runs/demo/<UTC time>) gets `summary.md` (the table, the
    command, the wall time), `scores.png`, `curve.png`, and the graph's own `student.pt`,
    `log.csv`, `eval.json`, `args.json` and `bag/`.
@@ -58,13 +60,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def closed_loop_scores(checkpoints: dict[str, Path], scenes: list) -> dict[str, dict]:
-    """Closed-loop metrics of each student on these scenes, through the renderer and the MPC."""
+def closed_loop_scores(checkpoints: dict[str, Path], scenes: list | str,
+                       threads: int = 1) -> dict[str, dict]:
+    """Closed-loop metrics of each student on these scenes (or this scene set), through the
+    renderer and the MPC."""
+    import torch
+
     from opted_sim.bank import pack_scenes
     from opted_sim.closed_loop import drive, evaluate
     from opted_sim.render.rasterizer import Rasterizer
+    from opted_sim.scenes.sources import load_scene_set
     from opted_student.driver import CameraStudentDriver
     from opted_student.models import load_student
+    torch.set_num_threads(threads)
+    scenes = load_scene_set(scenes) if isinstance(scenes, str) else scenes
     bank, renderer = pack_scenes(scenes), Rasterizer(scenes)
     out = {}
     for name, path in checkpoints.items():
@@ -72,6 +81,15 @@ def closed_loop_scores(checkpoints: dict[str, Path], scenes: list) -> dict[str, 
         out[name] = {k: float(v) for k, v in evaluate(drive(
             bank, CameraStudentDriver(model, renderer))).items() if isinstance(v, (int, float))}
     return out
+
+
+def scoring_pool():
+    """One process beside this one for closed-loop scoring: the graph's executor keeps one core
+    busy, so the base student is scored on the other while the graph trains, and after it the two
+    scene sets are scored at once (spawned: nothing of rclpy is inherited). A run that stops early
+    terminates it, so an interrupted job does not wait for the scores."""
+    import multiprocessing
+    return multiprocessing.get_context('spawn').Pool(1)     # leaving `with` terminates it
 
 
 def _rows(log_csv: Path) -> list[dict]:
@@ -166,26 +184,36 @@ def main(argv=None) -> int:
         graph_argv += ['--eval-scenes', args.graph_eval]
     if not args.no_bag:
         graph_argv += ['--bag', str(out / 'bag')]
-    status = graph.main(graph_argv)
-    if status:
-        return status
-    rows = _rows(out / 'log.csv')
-    if len(rows) < args.epochs * len(sets[args.scenes]) or \
-            not (out / 'student.pt').is_file():
-        print(f'opted demo: the graph run stopped after {len(rows)} training episodes; it '
-              f'resumes with the same command and --out {out}')
-        return 1
-    table = {}
-    if args.graph_eval:
-        scores = metrics.read_json(out / 'eval.json')
-        table[f'{args.graph_eval}, through the graph'] = {
-            'base': scores['before'], '+ OPTED': scores['after']}
-    students = {'base': args.checkpoint, '+ OPTED': out / 'student.pt'}
-    scored = {}
-    for title, spec in (('training scenes', args.scenes), ('held-out scenes', args.heldout)):
-        if spec:
-            print(f'scoring base and fine-tuned students on {title} {spec} ...', flush=True)
-            scored[spec] = closed_loop_scores(students, sets[spec])
+    specs = [(title, spec) for title, spec in (('training scenes', args.scenes),
+                                                ('held-out scenes', args.heldout)) if spec]
+    with scoring_pool() as pool:
+        base = {spec: pool.apply_async(closed_loop_scores, ({'base': args.checkpoint}, spec,
+                                                            args.threads)) for _, spec in specs}
+        status = graph.main(graph_argv)
+        if status:
+            return status
+        rows = _rows(out / 'log.csv')
+        if len(rows) < args.epochs * len(sets[args.scenes]) or \
+                not (out / 'student.pt').is_file():
+            print(f'opted demo: the graph run stopped after {len(rows)} training episodes; it '
+                  f'resumes with the same command and --out {out}')
+            return 1
+        table = {}
+        if args.graph_eval:
+            scores = metrics.read_json(out / 'eval.json')
+            table[f'{args.graph_eval}, through the graph'] = {
+                'base': scores['before'], '+ OPTED': scores['after']}
+        tuned = {'+ OPTED': out / 'student.pt'}
+        print('scoring the fine-tuned student on ' + ' and '.join(
+            f'{title} {spec}' for title, spec in specs) + ' ...', flush=True)
+        # the first set in the other process, the others here, at the same time
+        later = {spec: pool.apply_async(closed_loop_scores, (tuned, spec, args.threads))
+                 for _, spec in specs[:1]}
+        here = {spec: closed_loop_scores(tuned, sets[spec], args.threads) for _, spec in specs[1:]}
+        scored = {}
+        for title, spec in specs:
+            after = later[spec].get() if spec in later else here[spec]
+            scored[spec] = {**base[spec].get(), **after}
             table[f'{title.capitalize()} ({spec}), in process'] = scored[spec]
     metrics.write_json(out / 'scores.json', scored)
     plot_curve(rows, out / 'curve.png')
