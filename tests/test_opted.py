@@ -150,3 +150,41 @@ def test_action_opted_iteration_moves_the_student_towards_the_teacher():
     before = buffer_kl()
     trainer.update()
     assert stats['states'] == 2 * 30 and buffer_kl() < 0.3 * before
+
+
+def test_the_scored_label_window_ends_at_the_first_collision():
+    """label_window 'scored' keeps the states up to the one where the scoring window ends (here
+    the student drives into a car parked in its lane), 'episode' every visited state; the kept
+    states are the same pairs."""
+    scene = scene_with([(25.0, 0.0, 0.0, 4.5, 2.0)], ego_speed=8.0, steps=31)
+    bank = pack_scenes([scene])
+    cam = CameraSpec(width_px=64, height_px=32)
+    torch.manual_seed(0)
+    model = build_student(ltf_config(width=8, latent=32, hidden=64, camera=cam))
+    labeller = Lambda(Simulator(bank, 1), LogReplayTeacher(), horizon_steps=40)
+    from opted_trainer.opted import collect
+    rollouts = {}
+    for window in ('episode', 'scored'):
+        driver = CameraStudentDriver(model, Rasterizer([scene]))
+        rollouts[window], _ = collect(driver, labeller, bank, np.array([0]),
+                                      OptedConfig(label_window=window))
+    # where the window ends, found by driving the same student again step by step
+    driver = CameraStudentDriver(model, Rasterizer([scene]))
+    sim = Simulator(bank, 1)
+    sim.reset(np.array([0]))
+    driver.reset(1)
+    end = None
+    for t in range(30):
+        actions, _ = driver.control(sim, driver.plan(sim).plan)
+        sim.step(actions)
+        m = sim.measurements
+        if m.collision[0] != 0 or m.offroad[0] or m.route_distance[0] >= 4.0:
+            end = t + 1                      # the state reached by this step is the last kept
+            break
+    assert end is not None and end < 25, 'the student should hit the parked car'
+    full, scored = rollouts['episode'][0], rollouts['scored'][0]
+    assert len(full['latent']) == 30 and len(scored['latent']) == end + 1
+    for key in ('latent', 'speed', 'target', 'valid'):
+        assert torch.equal(scored[key], full[key][:end + 1]), key
+    with pytest.raises(ValueError, match='label_window'):
+        OptedConfig(label_window='sometimes')

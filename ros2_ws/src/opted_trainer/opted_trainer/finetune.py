@@ -28,13 +28,14 @@ from opted_sim.scenes.sources import load_scene_set
 from opted_student.driver import CameraStudentDriver
 from opted_student.models import load_student, save_student
 from opted_teacher.lambda_labeller import lambda_from_checkpoint
-from opted_trainer.opted import OptedConfig, OptedTrainer
+from opted_trainer.opted import LABEL_WINDOWS, METHODS, OptedConfig, OptedTrainer
 
 REPO = repo_root()
 DEFAULT_TEACHER = REPO / 'checkpoints' / 'teacher-attention' / 'teacher.pt'
 DEFAULT_STUDENT = REPO / 'checkpoints' / 'student-ltf' / 'student.pt'
 CONFIG_FLAGS = ('method', 'scenes_per_iteration', 'buffer_rollouts', 'epochs',
-                'updates_per_iteration', 'batch', 'lr', 'consumed_s', 'consumed_weight', 'seed')
+                'updates_per_iteration', 'batch', 'lr', 'consumed_s', 'consumed_weight',
+                'label_window', 'seed')
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -55,7 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
         f = next(x for x in dataclasses.fields(OptedConfig) if x.name == name)
         p.add_argument('--' + name.replace('_', '-'), type=type(getattr(defaults, name)),
                        default=getattr(defaults, name), help=f.metadata.get('doc'),
-                       **({'choices': ('opted', 'bc', 'road')} if name == 'method' else {}))
+                       **({'choices': METHODS} if name == 'method' else
+                          {'choices': LABEL_WINDOWS} if name == 'label_window' else {}))
     return p
 
 

@@ -28,12 +28,14 @@ import torch
 
 from opted_sim.atomic import write_atomic
 from opted_sim.bank import SceneBank
+from opted_sim.metrics import MetricsConfig
 from opted_sim.simulator import SimConfig, Simulator
 from opted_student.data import to_local
 from opted_student.driver import CameraStudentDriver
 
 
 METHODS = ('opted', 'bc', 'road')
+LABEL_WINDOWS = ('episode', 'scored')
 
 
 @dataclass(frozen=True)
@@ -53,11 +55,17 @@ class OptedConfig:
     road_blend_s: float = field(default=2.0, metadata={
         'doc': 's, RoaD-recovery: the recovery joins the log over this time'})
     label_horizon_steps: int = field(default=40, metadata={'doc': 'Lambda rollout steps (4 s)'})
+    label_window: str = field(default='episode', metadata={
+        'doc': "'episode': every visited state (the paper); 'scored': the states of the scoring "
+               "window only, up to the first collision, off-road or corridor exit"})
     seed: int = field(default=0, metadata={'doc': 'scene order and minibatch seed'})
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"OptedConfig.method: '{self.method}' is not one of {METHODS}")
+        if self.label_window not in LABEL_WINDOWS:
+            raise ValueError(f"OptedConfig.label_window: '{self.label_window}' is not one of "
+                             f"{LABEL_WINDOWS}")
 
 
 def horizon_weights(times: np.ndarray, consumed_s: float, consumed_weight: float) -> np.ndarray:
@@ -213,6 +221,9 @@ def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.nda
     parts: list[list[dict]] = [[] for _ in rows]
     label_s = recovering = 0.0
     states = 0
+    ended = np.zeros(len(rows), bool)        # label_window 'scored': past the window's last state
+    cut = np.zeros(len(rows), bool)          # the state now is the window's last (kept)
+    corridor_m = MetricsConfig().corridor_m
     started = time.perf_counter()
     for t in range(steps - 1):
         st = sim.state
@@ -222,7 +233,8 @@ def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.nda
             sim.set_ego_state(np.arange(len(rows)), st.scene, t_log,
                               sim.log_ego_state(st.scene, t_log), reset_episode=False)
             st = sim.state
-        live = np.nonzero(st.t < bank.num_steps[st.scene] - 1)[0]
+        live = np.nonzero((st.t < bank.num_steps[st.scene] - 1) & ~ended)[0]
+        ended |= cut
         step = driver.plan(sim)
         executed = step.plan
         if len(live):
@@ -251,6 +263,9 @@ def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.nda
         else:
             actions, _ = driver.control(sim, executed)
         sim.step(actions)
+        if config.label_window == 'scored' and config.method != 'bc':
+            m = sim.measurements                # what ends opted_sim.metrics' scoring window
+            cut = (m.collision != 0) | m.offroad | (m.route_distance >= corridor_m)
     rollouts = [episode_rollout(p) for p in parts if p]
     total = time.perf_counter() - started
     return rollouts, {'states': states, 'collect_s': total - label_s, 'label_s': label_s,

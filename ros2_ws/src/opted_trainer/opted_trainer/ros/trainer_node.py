@@ -236,6 +236,10 @@ class TrainerNode(Node):
         self.config = declare_config(self, OptedConfig, 'opted.', opted)
         if self.settings.mode not in MODES:
             raise ValueError(f"mode: '{self.settings.mode}', expected one of {MODES}")
+        if self.config.label_window != 'episode':
+            raise ValueError(f"opted.label_window: '{self.config.label_window}'; the trainer "
+                             "node labels every visited state ('episode'), 'scored' is the "
+                             "in-process loop's only (opted finetune --label-window)")
         self.mode = self.settings.mode
         self.run_dir = Path(self.settings.run_dir) if self.settings.run_dir else None
         if self.mode == 'train' and self.run_dir is None:
