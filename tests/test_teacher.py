@@ -1,5 +1,6 @@
 """Teacher core: GAE, policies, PPO learning and resuming, and Lambda."""
 import dataclasses
+import os
 from pathlib import Path
 
 import numpy as np
@@ -14,10 +15,12 @@ from opted_sim.scenes.womd import load_womd_file
 from opted_sim.simulator import SimConfig, Simulator
 from opted_teacher.labeller import LabelRequestError
 from opted_teacher.lambda_labeller import Lambda, LogReplayTeacher, TorchTeacher
-from opted_teacher.policy import TeacherConfig, build_teacher, load_teacher
-from opted_teacher.ppo import PPOConfig, PPOTrainer, gae
+from opted_teacher.policy import ACTION_SCALE, TeacherConfig, build_teacher, load_teacher
+from opted_teacher.ppo import PPOConfig, PPOTrainer, gae, obs_to_torch
 
-DATA = Path(__file__).resolve().parents[1] / 'data' / 'womd'
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / 'data' / 'womd'
+SHIPPED_TEACHER = ROOT / 'checkpoints' / 'teacher-attention' / 'teacher.pt'
 
 
 def test_gae_matches_a_hand_computed_case():
@@ -181,6 +184,110 @@ def test_lambda_is_deterministic_and_validates_requests():
         labeller.label(np.zeros(1, np.int64), np.array([0]), ego[:1], [1.0, 2.5])
     with pytest.raises(LabelRequestError, match='scenes'):
         labeller.label(np.array([3]), np.array([0]), ego[:1], [1.0])
+
+
+def _randomised(model):
+    """Every parameter and normalisation statistic away from its initial value."""
+    torch.manual_seed(1)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0.0, 0.5)
+        for norm in (model.ego_norm, model.agent_norm, model.road_norm):
+            norm.mean.normal_(0.0, 1.0)
+            norm.var.uniform_(0.5, 2.0)
+    return model
+
+
+def test_attention_inference_equals_the_module_forward():
+    import copy
+    from opted_teacher.inference import AttentionInference
+    model = _randomised(build_teacher(TeacherConfig(width=32, heads=4))).eval()
+    torch.manual_seed(2)
+    agent_mask = torch.rand(64, 5) < 0.5
+    agent_mask[0], agent_mask[1] = True, False
+    road_mask = torch.rand(64, 7) < 0.7
+    road_mask[1:3] = False
+    road_type = torch.randint(-1, 10, (64, 7)).to(torch.int8)     # out of range: clamped
+    obs = {'ego': torch.randn(64, 9), 'agents': torch.randn(64, 5, 7), 'agent_mask': agent_mask,
+           'roads': torch.randn(64, 7, 7), 'road_type': road_type, 'road_mask': road_mask}
+    fast_mean, fast_log_std = AttentionInference(model)(obs)
+    with torch.no_grad():
+        mean, log_std, _, _ = model(obs)
+        exact = copy.deepcopy(model).double()(
+            {k: v.double() if v.is_floating_point() else v for k, v in obs.items()})[0]
+    # Float32 rounding: as close to the float64 forward as the module's own float32 forward.
+    bound = 2 * (mean.double() - exact).abs().max() + 1e-6 * exact.abs().max()
+    assert (fast_mean.double() - exact).abs().max() <= bound
+    torch.testing.assert_close(fast_log_std, log_std)
+
+
+class _ModuleTeacher:
+    """A teacher module's own forward (TorchTeacher before its inference path), batch at once."""
+
+    def __init__(self, model):
+        self.model = model
+
+    def act(self, sim):
+        with torch.no_grad():
+            mean, log_std, _, _ = self.model(obs_to_torch(sim.obs))
+            scale = torch.tensor(ACTION_SCALE)
+            std = (log_std.exp() * scale).expand_as(mean)
+            return (mean * scale).double().numpy(), std.double().numpy()
+
+
+def test_lambda_labels_do_not_depend_on_the_batch_split():
+    scenes = load_womd_file(DATA / 'tfrecord-00004-of-01000_157.json.gz')     # 5 ego-episodes
+    bank = pack_scenes(scenes)
+    sim = Simulator(bank, 1, SimConfig(max_agents=8, max_roads=16))
+    model = _randomised(build_teacher(TeacherConfig(width=16, heads=2)))
+    with torch.no_grad():
+        model.mean.weight.mul_(0.005)          # actions that vary, within the bounds
+        model.mean.bias.zero_()
+    states = np.repeat(np.arange(bank.num_scenes), 3)
+    steps = np.tile([0, 30, 60], bank.num_scenes)
+    ego = sim.log_ego_state(states, steps)
+    times = 0.5 * np.arange(1, 9)
+
+    reference = Lambda(sim, _ModuleTeacher(model), 40).label(states, steps, ego, times)
+    assert np.ptp(reference.action_mean, 0).min() > 0.02            # the actions vary
+    teacher = TorchTeacher(model)
+    assert teacher.concurrent
+    for workers in (1, 2, 5):
+        labels = Lambda(sim, teacher, 40, workers=workers).label(states, steps, ego, times)
+        np.testing.assert_allclose(labels.waypoints, reference.waypoints, atol=1e-5)
+        np.testing.assert_allclose(labels.rollout, reference.rollout, atol=1e-5)
+        np.testing.assert_array_equal(labels.valid, reference.valid)
+        np.testing.assert_allclose(labels.action_mean, reference.action_mean, atol=1e-5)
+        np.testing.assert_allclose(labels.action_std, reference.action_std, rtol=1e-6)
+    empty = Lambda(sim, teacher, 40).label(states[:0], steps[:0], ego[:0], times)
+    assert empty.waypoints.shape == (0, 8, 2) and empty.action_mean.shape == (0, 2)
+    # The inference path follows the weights: changed in place, the actions change with them.
+    with torch.no_grad():
+        model.mean.bias.add_(0.1)
+    moved = Lambda(sim, teacher, 40, workers=2).label(states, steps, ego, times)
+    assert np.abs(moved.action_mean - reference.action_mean).min() > 1e-3
+
+
+def test_lambda_with_the_shipped_teacher_labels_as_its_module_does():
+    from opted_teacher.lambda_labeller import teacher_sim_config
+    model, payload = load_teacher(SHIPPED_TEACHER)
+    bank = pack_scenes(load_womd_file(DATA / 'tfrecord-00004-of-01000_157.json.gz'))
+    sim = Simulator(bank, 1, teacher_sim_config(payload))
+    states = np.repeat(np.arange(bank.num_scenes), 30)
+    steps = np.tile(np.arange(0, 90, 3), bank.num_scenes)
+    ego = sim.log_ego_state(states, steps)
+    times = 0.5 * np.arange(1, 9)
+    reference = Lambda(sim, _ModuleTeacher(model), 40).label(states, steps, ego, times)
+    labeller = Lambda(sim, TorchTeacher(model), 40)
+    assert labeller._parts(len(states)) == (2 if (os.cpu_count() or 1) >= 2 else 1)
+    labels = labeller.label(states, steps, ego, times)
+    np.testing.assert_array_equal(labels.valid, reference.valid)
+    np.testing.assert_allclose(labels.action_mean, reference.action_mean, atol=1e-4)
+    # Float32 rounding moves the rollouts by micrometres, except where one passes that close to
+    # an edge of the map's grid cells: the road-segment list of the observation changes there (1
+    # of these 150 states, from 3.3 s on).
+    error = np.abs(labels.waypoints - reference.waypoints).max((1, 2))
+    assert np.mean(error > 1e-4) <= 0.02 and np.median(error) < 1e-5
 
 
 def test_behaviour_cloning_warm_start_fits_the_logged_actions():

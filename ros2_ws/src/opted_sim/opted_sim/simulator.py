@@ -345,6 +345,8 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scr
 
 
 def _scratch(args):
+    """Per-simulator scratch buffers of the kernels (so simulators can step in parallel threads:
+    the kernels release the GIL)."""
     agent_offset, cell_segments = args[1], args[21]
     most_agents = int(np.max(np.diff(agent_offset)))
     return (np.zeros((2, 4, 2)), np.zeros(cell_segments.shape[1], np.int64),
@@ -352,13 +354,13 @@ def _scratch(args):
             np.zeros(most_agents, np.int64))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _refresh_kernel(envs, full_search, reset_rc, polys, segs, segd, scratch_d, scratch_j, *args):
     for i in envs:
         _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scratch_j, *args)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _step_kernel(actions, polys, segs, segd, scratch_d, scratch_j, *args):
     (num_steps, agent_offset, agent_xy, agent_yaw, agent_vel, agent_valid, agent_size, ego_agent,
      route_xy, route_s, route_len, seg_offset, seg_a, seg_b, seg_type, seg_light, light_states,

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 
@@ -9,30 +10,39 @@ import numpy as np
 import torch
 
 from opted_sim.bank import pack_scenes
+from opted_sim.paths import repo_root
 from opted_sim.rewards import DenseRouteReward
 from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig, Simulator
-from opted_teacher.lambda_labeller import Lambda, TorchTeacher
-from opted_teacher.policy import TeacherConfig, build_teacher
+from opted_teacher.lambda_labeller import Lambda, TorchTeacher, teacher_sim_config
+from opted_teacher.policy import TeacherConfig, build_teacher, load_teacher
 from opted_teacher.ppo import PPOConfig, PPOTrainer
+
+SHIPPED_TEACHER = repo_root() / 'checkpoints' / 'teacher-attention' / 'teacher.pt'
 
 
 def _parser(prog: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog)
     p.add_argument('--scenes', default='womd:train', help='scene set')
-    p.add_argument('--max-agents', type=int, default=32)
-    p.add_argument('--max-roads', type=int, default=64)
-    p.add_argument('--width', type=int, default=64)
+    p.add_argument('--max-agents', type=int, default=None,
+                   help='partner slots (default: 32, or the --teacher checkpoint\'s)')
+    p.add_argument('--max-roads', type=int, default=None,
+                   help='road slots (default: 64, or the --teacher checkpoint\'s)')
+    p.add_argument('--width', type=int, default=64, help='width of an untrained teacher')
     p.add_argument('--threads', type=int, default=2, help='torch threads (2 cores)')
     return p
 
 
-def _simulator(args, num_envs: int) -> Simulator:
-    """The benchmarks' simulator over the chosen scenes, torch threads set."""
+def _simulator(args, num_envs: int, config: SimConfig = SimConfig(max_agents=32, max_roads=64)
+               ) -> Simulator:
+    """The benchmarks' simulator over the chosen scenes, torch threads set; --max-agents and
+    --max-roads override `config`'s observation sizes."""
     torch.set_num_threads(args.threads)
     bank = pack_scenes(load_scene_set(args.scenes))
-    return Simulator(bank, num_envs, SimConfig(max_agents=args.max_agents,
-                                               max_roads=args.max_roads))
+    config = dataclasses.replace(
+        config, max_agents=config.max_agents if args.max_agents is None else args.max_agents,
+        max_roads=config.max_roads if args.max_roads is None else args.max_roads)
+    return Simulator(bank, num_envs, config)
 
 
 def ppo(argv=None) -> int:
@@ -48,8 +58,8 @@ def ppo(argv=None) -> int:
     for _ in range(args.iterations):
         trainer.train_iteration()
     rate = (trainer.env_steps - steps) / (time.perf_counter() - start)
-    print(f'PPO (attention teacher, width {args.width}, {args.max_agents} agents / '
-          f'{args.max_roads} roads, {args.num_envs} envs, {args.threads} threads): '
+    print(f'PPO (attention teacher, width {args.width}, {sim.config.max_agents} agents / '
+          f'{sim.config.max_roads} roads, {args.num_envs} envs, {args.threads} threads): '
           f'{rate:,.0f} env steps/s end to end')
     print(json.dumps({'ppo_env_steps_per_s': round(rate)}))
     return 0
@@ -57,12 +67,26 @@ def ppo(argv=None) -> int:
 
 def label(argv=None) -> int:
     p = _parser('opted bench label')
+    p.add_argument('--teacher', default=str(SHIPPED_TEACHER),
+                   help="teacher checkpoint, labelling in the simulator settings it was trained "
+                        "with (default: the shipped one); 'untrained': an untrained attention "
+                        "teacher of --width")
     p.add_argument('--batch', type=int, default=512)
     p.add_argument('--rounds', type=int, default=3)
     args = p.parse_args(argv)
-    sim = _simulator(args, 1)
+    if args.teacher == 'untrained':
+        model, config = build_teacher(TeacherConfig(width=args.width)), SimConfig(max_agents=32,
+                                                                                  max_roads=64)
+    else:
+        model, payload = load_teacher(args.teacher)
+        config = teacher_sim_config(payload)
+    sim = _simulator(args, 1, config)
     bank = sim.bank
-    labeller = Lambda(sim, TorchTeacher(build_teacher(TeacherConfig(width=args.width))), 40)
+    labeller = Lambda(sim, TorchTeacher(model), 40)
+    c = model.config
+    print(f'teacher: {args.teacher} ({c.kind}, width {c.width}, {c.heads} heads); observation '
+          f'{sim.config.max_agents} agents / {sim.config.max_roads} roads; {bank.num_scenes} '
+          f'scenes of {args.scenes}')
     rng = np.random.default_rng(0)
     scenes = rng.integers(0, bank.num_scenes, args.batch)
     steps = np.minimum(rng.integers(0, 50, args.batch), bank.num_steps[scenes] - 2)
@@ -73,6 +97,10 @@ def label(argv=None) -> int:
     for _ in range(args.rounds):
         labeller.label(scenes, steps, ego, times)
     rate = args.batch * args.rounds / (time.perf_counter() - start)
-    print(f'Lambda, K = 40 (4 s), batch {args.batch}, {args.threads} threads: {rate:,.0f} labels/s')
-    print(json.dumps({'labels_per_s_k40': round(rate)}))
+    workers = labeller._parts(args.batch)
+    print(f'Lambda, K = 40 (4 s), batch {args.batch}, {workers} worker thread(s) '
+          f'({args.threads} torch threads if 1): {rate:,.0f} labels/s')
+    print(json.dumps({'labels_per_s_k40': round(rate), 'teacher': args.teacher,
+                      'max_agents': sim.config.max_agents, 'max_roads': sim.config.max_roads,
+                      'batch': args.batch, 'workers': workers, 'threads': args.threads}))
     return 0

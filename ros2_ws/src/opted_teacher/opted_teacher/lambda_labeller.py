@@ -10,6 +10,9 @@ physical units (acceleration m/s^2, steering rad), read from the simulator's cur
 """
 from __future__ import annotations
 
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Protocol, Sequence
 
@@ -18,11 +21,12 @@ import torch
 
 from opted_sim.bank import with_agents
 from opted_sim.simulator import SimConfig, Simulator
+from opted_teacher.inference import AttentionInference
 from opted_teacher.labeller import (
     LabelBatch, LabelRequestError, StudentStates, UnknownSceneError, validate_times,
 )
 from opted_teacher.perception import PerceivedAgents, constant_velocity_tracks
-from opted_teacher.policy import ACTION_SCALE
+from opted_teacher.policy import ACTION_SCALE, AttentionTeacher
 from opted_teacher.ppo import obs_to_torch
 
 
@@ -32,23 +36,47 @@ class Teacher(Protocol):
 
 
 class TorchTeacher:
-    """A trained teacher network as a Lambda teacher (mean actions; recurrent ones start fresh)."""
+    """A trained teacher network as a Lambda teacher (mean actions; recurrent ones start fresh).
+
+    An AttentionTeacher runs through `AttentionInference` (the same mean actions up to float32
+    rounding at a fraction of the cost), rebuilt whenever the module's weights have changed."""
 
     def __init__(self, model: torch.nn.Module):
         self.model = model.eval()
         self._state = None
+        self._fast, self._fast_key = None, None
+        self._scale = torch.tensor(ACTION_SCALE)
 
     def reset(self, batch: int):
         self._state = self.model.initial_state(batch)
+        self._inference()
 
-    @torch.no_grad()
+    @property
+    def concurrent(self) -> bool:
+        """act may run in several threads at once (on different simulators): no recurrent state."""
+        return type(self.model) is AttentionTeacher
+
+    def _inference(self):
+        if type(self.model) is not AttentionTeacher:
+            return None
+        tensors = [*self.model.parameters(), *self.model.buffers()]
+        key = tuple((id(t), t._version) for t in tensors)
+        if key != self._fast_key:
+            self._fast, self._fast_key = AttentionInference(self.model), key
+        return self._fast
+
     def act(self, sim: Simulator):
-        if self._state is not None and self._state[0].shape[0] != sim.num_envs:
-            self.reset(sim.num_envs)
-        mean, log_std, _, self._state = self.model(obs_to_torch(sim.obs), self._state)
-        scale = torch.tensor(ACTION_SCALE)
-        std = (log_std.exp() * scale).expand_as(mean)
-        return (mean * scale).double().numpy(), std.double().numpy()
+        fast = self._inference()
+        with torch.inference_mode():
+            obs = obs_to_torch(sim.obs)
+            if fast is not None:
+                mean, log_std = fast(obs)
+            else:
+                if self._state is not None and self._state[0].shape[0] != sim.num_envs:
+                    self.reset(sim.num_envs)
+                mean, log_std, _, self._state = self.model(obs, self._state)
+            std = (log_std.exp() * self._scale).expand_as(mean)
+            return (mean * self._scale).double().numpy(), std.double().numpy()
 
 
 class LogReplayTeacher:
@@ -75,9 +103,21 @@ class Labels:
 
 
 class Lambda:
-    def __init__(self, sim: Simulator, teacher: Teacher, horizon_steps: int = 40):
+    """workers: threads that each drive a contiguous part of a batch, for a teacher that can act
+    from several threads at once (`concurrent`, e.g. a TorchTeacher over an AttentionTeacher; any
+    other teacher drives the whole batch in the calling thread). Each worker has one torch thread;
+    the simulator's kernels and torch release the GIL, so the parts run on separate cores. None: 2
+    where the machine has two cores or more and each part gets at least `min_part` states, else 1
+    (the calling thread, with its torch threads). The labels do not depend on the split beyond
+    float32 rounding."""
+
+    min_part = 32
+
+    def __init__(self, sim: Simulator, teacher: Teacher, horizon_steps: int = 40,
+                 workers: int | None = None):
         self.base, self.teacher, self.horizon_steps = sim, teacher, horizon_steps
         self.dt = sim.config.dt
+        self.workers = workers
 
     @property
     def max_horizon_s(self) -> float:
@@ -94,13 +134,36 @@ class Lambda:
         times = validate_times(times, self.max_horizon_s)
         if np.any(scenes < 0) or np.any(scenes >= self.base.bank.num_scenes):
             raise LabelRequestError('scenes: index outside the scene bank')
+        steps = np.asarray(steps, np.int64)
+        ego = np.asarray(ego, np.float64)
         if agents is None:
-            sim, sim_scenes = self.base.fork(np.zeros(batch, np.int64)), scenes
+            source, sim_scenes = self.base, scenes
         else:
-            sim, sim_scenes = self._perceived_traffic(scenes, steps, agents), np.arange(batch)
-        sim.set_ego_state(np.arange(batch), sim_scenes, steps, ego, reset_episode=True)
+            source, sim_scenes = self._perceived_traffic(scenes, steps, agents), np.arange(batch)
         if hasattr(self.teacher, 'reset'):
             self.teacher.reset(batch)
+        parts = np.array_split(np.arange(batch), self._parts(batch))
+        jobs = [(source, sim_scenes[p], steps[p], ego[p]) for p in parts]
+        if len(jobs) == 1:
+            results = [self._drive(*jobs[0])]
+        else:
+            pool = _worker_pool(len(jobs))
+            results = [f.result() for f in [pool.submit(self._drive, *job) for job in jobs]]
+        mean0, std0, rollout, reached = (np.concatenate(r) for r in zip(*results))
+        return Labels(*_resample(rollout, reached, times, self.dt), mean0, std0, rollout)
+
+    def _parts(self, batch: int) -> int:
+        if not getattr(self.teacher, 'concurrent', False) or getattr(_WORKER, 'active', False):
+            return 1                  # (a label call from a worker runs inline: no deadlock)
+        if self.workers is not None:
+            return max(1, min(self.workers, batch))
+        return 2 if (os.cpu_count() or 1) >= 2 and batch >= 2 * self.min_part else 1
+
+    def _drive(self, source: Simulator, scenes, steps, ego):
+        """The teacher's K-step rollout from each state, in a fork of `source` (one env a state)."""
+        batch = len(scenes)
+        sim = source.fork(np.zeros(batch, np.int64))
+        sim.set_ego_state(np.arange(batch), scenes, steps, ego, reset_episode=True)
         mean0, std0 = self.teacher.act(sim)
         rollout = np.zeros((batch, self.horizon_steps + 1, 3))
         rollout[:, 0] = sim.state.ego[:, :3]
@@ -112,8 +175,9 @@ class Lambda:
             sim.step(mean)
             rollout[:, k] = sim.state.ego[:, :3]
             reached[:, k] = sim.state.t > before          # the log had a step left to drive
-            mean, _ = self.teacher.act(sim)
-        return Labels(*_resample(rollout, reached, times, self.dt), mean0, std0, rollout)
+            if k < self.horizon_steps:                     # (the last state's action is unused)
+                mean, _ = self.teacher.act(sim)
+        return mean0, std0, rollout, reached
 
     def _perceived_traffic(self, scenes, steps, agents) -> Simulator:
         """One env per state over a bank whose scene b is scenes[b] with agents[b] extrapolated."""
@@ -138,6 +202,37 @@ def _resample(rollout, reached, times, dt):
     points = (1 - w) * local[rows, lo] + w * local[rows, lo + 1]
     valid = reached[rows, lo] & (reached[rows, lo + 1] | (w[..., 0] == 0))
     return points, valid
+
+
+_POOL: tuple[ThreadPoolExecutor, int] | None = None
+_POOL_LOCK = threading.Lock()
+_WORKER = threading.local()
+
+
+def _worker_pool(workers: int) -> ThreadPoolExecutor:
+    """The process's Lambda worker threads (at least `workers`), each with one torch thread. The
+    threads are started here and the calling thread's torch thread count is put back afterwards:
+    torch.set_num_threads sets the count of the thread calling it and the default new threads
+    take, so setting 1 in each worker leaves the caller's count alone but not the default. A
+    larger pool replaces a smaller one (whose idle threads stay, calls in flight keep it)."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None or _POOL[1] < workers:
+            threads = torch.get_num_threads()
+            pool = ThreadPoolExecutor(workers, thread_name_prefix='lambda')
+            started = threading.Barrier(workers)
+            for f in [pool.submit(_single_threaded, started) for _ in range(workers)]:
+                f.result()
+            torch.set_num_threads(threads)
+            _POOL = (pool, workers)
+        return _POOL[0]
+
+
+def _single_threaded(started: threading.Barrier):
+    torch.get_num_threads()     # a thread takes the default count at its first call; then 1
+    torch.set_num_threads(1)
+    _WORKER.active = True
+    started.wait(timeout=60)    # each of the pool's threads runs this once: all are started
 
 
 class TeacherLabeller:

@@ -1,0 +1,172 @@
+"""Fast inference of a trained `AttentionTeacher`: its mean actions from the simulator's
+observation, equal to the module's forward up to float32 rounding at about a third of the cost
+(Lambda runs it 40 times per label).
+
+The cost of the module is in its agent and road tokens (32 + 64 per state): a token MLP (Linear,
+LayerNorm, GELU, Linear) and a single-query cross-attention over them. Rearranged, exactly:
+
+- The first Linear over the normalised inputs and the road type's one-hot is z = A_z x' with
+  x' = (x, one-hot) or (x, 1), 15 or 8 inputs. LayerNorm centres z over its w features (A: A_z
+  with each column's mean over the features removed) and divides by s = sqrt(|A x'|^2 / w + eps)
+  = sqrt(|R x'|^2 / w + eps) with A = QR, so LN(z) = gain * (A x') / s + bias, computed per token
+  from its few inputs (`_first_layer`, a numba kernel, valid tokens only; the others are zeros
+  and masked out of the attention).
+- The token MLP ends in a Linear and the attention's key, value and output projections are
+  linear, so with one query they fold into per-query vectors: the score of token j in head h is
+  <u_j, g_h(q)> + c_h(q) over the hidden features u_j = GELU(LN(z_j)) (the key bias adds the same
+  to every token and cancels; the learned null token has its own score), and the output is
+  M @ (sum_j p_hj u_j) plus bias terms weighted by the null token's probability. Per token that is
+  2 x heads x w multiply-adds instead of the w x w and w x 2w products.
+"""
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from opted_teacher.policy import (
+    AGENT_FEATURES, ROAD_FEATURES, AttentionTeacher, CrossAttention, RunningNorm,
+)
+
+
+@numba.njit(cache=True, nogil=True, fastmath={'reassoc', 'contract'})
+def _first_layer(x, types, mask, root, first, bias, eps, categories):
+    """LayerNorm(first Linear) of every valid token, zeros elsewhere: (B, n, w) float32. x: (B, n,
+    f) raw inputs; types: (B, n) road types (categories > 0) or unused; root: (f + max(categories,
+    1), r) and first: (f + max(categories, 1), w), the rows of the inputs x' (module docstring)."""
+    b, n, f = x.shape
+    r_dim, w = root.shape[1], first.shape[1]
+    out = np.zeros((b, n, w), np.float32)
+    r = np.zeros(r_dim, np.float32)
+    y = np.zeros(w, np.float32)
+    for i in range(b):
+        for j in range(n):
+            if not mask[i, j]:
+                continue
+            row = f + (min(max(int(types[i, j]), 0), categories - 1) if categories > 0 else 0)
+            for c in range(r_dim):
+                r[c] = root[row, c]
+            for c in range(w):
+                y[c] = first[row, c]
+            for a in range(f):
+                xa = x[i, j, a]
+                for c in range(r_dim):
+                    r[c] += xa * root[a, c]
+                for c in range(w):
+                    y[c] += xa * first[a, c]
+            var = np.float32(0.0)
+            for c in range(r_dim):
+                var += r[c] * r[c]
+            scale = np.float32(1.0) / np.sqrt(var + eps)
+            for c in range(w):
+                out[i, j, c] = y[c] * scale + bias[c]
+    return out
+
+
+class _AbsorbedTokens:
+    """One token set of a trained AttentionTeacher (its input norm, token MLP and cross-attention)
+    rearranged for inference (module docstring), from a float64 snapshot of the weights."""
+
+    def __init__(self, norm: RunningNorm, encoder: nn.Sequential, attention: CrossAttention,
+                 features: int):
+        first, ln, last = encoder[0], encoder[1], encoder[3]
+        w, h = last.weight.shape[0], attention.heads
+        d = w // h
+        dbl = lambda t: t.detach().double()                                      # noqa: E731
+        w1 = dbl(first.weight)[:, :features] / torch.sqrt(dbl(norm.var) + 1e-6)
+        b1 = dbl(first.bias) - w1 @ dbl(norm.mean)
+        self.categories = first.weight.shape[1] - features                  # road types, or 0
+        extra = dbl(first.weight)[:, features:] + b1[:, None] if self.categories else b1[:, None]
+        a = torch.cat([w1, extra], 1)                                      # (w, inputs)
+        a = a - a.mean(0, keepdim=True)
+        self.root = (torch.linalg.qr(a).R / math.sqrt(w)).t().float().contiguous().numpy()
+        self.eps = np.float32(ln.eps)
+        self.first = (a * dbl(ln.weight)[:, None]).t().float().contiguous().numpy()  # (inputs, w)
+        self.ln_bias = dbl(ln.bias).float().numpy()
+        self.heads, self.dim = h, d
+        self.wq, self.bq = attention.q.weight.detach().clone(), attention.q.bias.detach().clone()
+        wk, wv = dbl(attention.kv.weight)[:w], dbl(attention.kv.weight)[w:]
+        bv = dbl(attention.kv.bias)[w:]
+        null = dbl(attention.null).reshape(w)
+        w2, b2 = dbl(last.weight), dbl(last.bias)
+        scale = 1.0 / math.sqrt(d)
+        # Per head: score vector g_h = q_h @ key[h, :, :w], real tokens' offset <q_h, key[h, :, w]>
+        # (the last Linear's bias), null token's score <q_h, key[h, :, w + 1]>.
+        self.key = torch.cat([(scale * wk @ w2).reshape(h, d, w),
+                              (scale * wk @ b2).reshape(h, d, 1),
+                              (scale * wk @ null).reshape(h, d, 1)], 2).float().contiguous()
+        wo = dbl(attention.out.weight).reshape(w, h, d)                    # out = sum_h wo_h v_h
+        self.value = torch.einsum('ohd,hdi->hio', wo, wv.reshape(h, d, w) @ w2).reshape(
+            h * w, w).float().contiguous()
+        # Real tokens' share of the last bias, (1 - p_null_h) value_real_h, the null token's
+        # value p_null_h value_null_h, and the value and output biases (the p sum to one).
+        value_real = torch.einsum('ohd,hd->ho', wo, (wv @ b2).reshape(h, d))
+        self.value_null = (torch.einsum('ohd,hd->ho', wo, (wv @ null).reshape(h, d))
+                           - value_real).float().contiguous()
+        self.bias = (dbl(attention.out.weight) @ bv + dbl(attention.out.bias)
+                     + value_real.sum(0)).float()
+
+    def __call__(self, query, x, mask, types=None):
+        b = x.shape[0]
+        types = np.zeros((1, 1), np.int8) if types is None else types.numpy()
+        u = F.gelu(torch.from_numpy(_first_layer(x.numpy(), types, mask.numpy(), self.root,
+                                                 self.first, self.ln_bias, self.eps,
+                                                 self.categories)))       # (B, n, w)
+        q = F.linear(query, self.wq, self.bq).view(b, self.heads, self.dim)
+        g = torch.bmm(q.transpose(0, 1), self.key).transpose(0, 1)        # (B, h, w + 2)
+        w = u.shape[-1]
+        scores = torch.baddbmm(g[:, :, w:w + 1], g[:, :, :w], u.transpose(1, 2))
+        scores = scores.masked_fill_(~mask[:, None, :], -math.inf)
+        p = torch.softmax(torch.cat([g[:, :, w + 1:], scores], -1), -1)  # (B, h, 1 + n)
+        pooled = torch.bmm(p[:, :, 1:], u)                                # (B, h, w)
+        out = torch.addmm(self.bias, pooled.reshape(b, self.heads * w), self.value)
+        return out.addmm_(p[:, :, 0], self.value_null)
+
+
+def _detached(module: nn.Module) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in module.parameters()]
+
+
+class AttentionInference:
+    """Mean actions (normalised) and log-std of a trained AttentionTeacher, from a snapshot of its
+    weights: no autograd, no value head. Rebuild it after the weights change."""
+
+    chunk = 256     # rows per pass: a pass's token features stay in the CPU's caches
+
+    def __init__(self, model: AttentionTeacher):
+        with torch.no_grad():
+            norm = model.ego_norm
+            self.ego_mean, self.ego_std = norm.mean.clone(), torch.sqrt(norm.var + 1e-6)
+            self.ego_enc = _detached(model.ego_enc)          # Linear, LayerNorm, Linear
+            self.ego_eps = model.ego_enc[1].eps
+            self.agents = _AbsorbedTokens(model.agent_norm, model.agent_enc, model.to_agents,
+                                          AGENT_FEATURES)
+            self.roads = _AbsorbedTokens(model.road_norm, model.road_enc, model.to_roads,
+                                         ROAD_FEATURES)
+            self.trunk = _detached(model.trunk) + _detached(model.mean)
+            self.log_std = model.log_std.detach().clone()
+
+    @torch.inference_mode()
+    def __call__(self, obs):
+        """obs: the simulator's observation as CPU tensors (`ppo.obs_to_torch`) ->
+        (mean (B, 2), log_std (2,)), normalised."""
+        batch = obs['ego'].shape[0]
+        if batch <= self.chunk:
+            return self._mean(obs), self.log_std
+        return torch.cat([self._mean({k: v[i:i + self.chunk] for k, v in obs.items()})
+                          for i in range(0, batch, self.chunk)]), self.log_std
+
+    def _mean(self, obs):
+        w1, b1, ln_w, ln_b, w2, b2 = self.ego_enc
+        x = (obs['ego'] - self.ego_mean) / self.ego_std
+        h = F.gelu(F.layer_norm(F.linear(x, w1, b1), (w1.shape[0],), ln_w, ln_b, self.ego_eps))
+        ego = F.linear(h, w2, b2)
+        a = self.agents(ego, obs['agents'], obs['agent_mask'])
+        r = self.roads(ego, obs['roads'], obs['road_mask'], obs['road_type'])
+        t1, c1, t2, c2, wm, bm = self.trunk
+        h = F.gelu(F.linear(F.gelu(F.linear(torch.cat([ego, a, r], -1), t1, c1)), t2, c2))
+        return F.linear(h, wm, bm)
