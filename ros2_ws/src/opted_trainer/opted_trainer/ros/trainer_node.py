@@ -202,8 +202,12 @@ class _Group:
     sync: StampSync
     plan_pub: object = None
     current: _Episode | None = None
-    loaded: int = 0                                  # publications its student confirmed
-    confirmed: set = field(default_factory=set)      # ... by their sha256
+    confirmed: set = field(default_factory=set)      # sha256 of publications its student loaded
+
+    @property
+    def loaded(self) -> int:
+        """Publications its student confirmed loading."""
+        return len(self.confirmed)
 
 
 @dataclass(eq=False)
@@ -364,9 +368,8 @@ class TrainerNode(Node):
         if sha not in self.published:
             self.get_logger().info(f'{group_topic(group.name, "student")} confirmed weights '
                                    f'{sha[:12]} this trainer did not publish: ignored')
-        elif sha not in group.confirmed:
+        else:
             group.confirmed.add(sha)
-            group.loaded += 1
 
     # ---------------------------------------------------------------------------- pairing
     def _on_state(self, name: str, stamp: int, msgs: dict):
