@@ -180,3 +180,45 @@ def test_unknown_scene_and_bad_step_fail_clearly():
         Rasterizer().render(bank, [0], [0], np.zeros((1, 3)), [CAMERA])
     with pytest.raises(ValueError, match='log step'):
         Rasterizer([scene]).render(bank, [0], [500], np.zeros((1, 3)), [CAMERA])
+
+
+def test_ground_texture_is_fixed_in_the_map_and_off_by_default():
+    scene = scene_with([AWAY], roads=two_lane_road())
+    bank, renderer = pack_scenes([scene]), Rasterizer([scene])
+    textured = dataclasses.replace(CAMERA, ground_texture=0.3)
+
+    def frame(x, camera=textured):
+        ego = np.zeros((1, 6))
+        ego[0, 0] = x
+        return renderer.render(bank, np.zeros(1, np.int64), np.zeros(1, np.int64), ego,
+                               [camera])[0, 0].astype(float)
+
+    flat, here, on = frame(0.0, CAMERA), frame(0.0), frame(1.0)
+    # The default camera draws flat ground: the lane's road patch is one colour.
+    assert flat[100:, 96:120].std(axis=(0, 1)).max() < 1.0
+    # The texture changes the ground only: the sky rows are those of the flat frame.
+    assert np.array_equal(here[:20], flat[:20])
+    assert here[100:, 96:120].std(axis=(0, 1)).min() > 5.0
+    # A point on the road keeps its brightness as the car drives 1 m towards it, while the
+    # pixel it was drawn at now shows another part of the road.
+    xs, ys = np.meshgrid(np.linspace(6.0, 9.0, 7), np.r_[np.linspace(-1.5, -0.4, 4),
+                                                         np.linspace(0.4, 1.5, 4)])
+    points = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)])
+
+    def brightness(img, pts):
+        uv, _ = textured.project(pts)
+        u, v = np.rint(uv).astype(int).T
+        return img[v, u].sum(-1)
+
+    matched = np.abs(brightness(here, points) - brightness(on, points - (1.0, 0.0, 0.0))).mean()
+    unmatched = np.abs(brightness(here, points) - brightness(on, points)).mean()
+    assert matched < 0.35 * unmatched, (matched, unmatched)
+    # The texture tiles the map every texture_tile_cells x texture_cell_m (64 m).
+    assert np.abs(frame(64.0) - here).mean() < 0.05
+
+
+def test_ground_texture_outside_its_range_is_refused():
+    with pytest.raises(ValueError, match='ground_texture'):
+        CameraSpec(ground_texture=1.5)
+    with pytest.raises(ValueError, match='texture_tile_cells'):
+        RasterConfig(texture_tile_cells=100)

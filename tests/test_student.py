@@ -505,3 +505,20 @@ def test_vavam_reads_its_speed_off_the_video_without_being_told(generated):
         told = model.plan(latent, speed, None, torch.as_tensor(obs.command))
         blind = model.plan(latent, None, None, torch.as_tensor(obs.command))
     assert torch.equal(told, blind)
+
+
+def test_evaluator_speed_error_hand_computed_and_refused_for_ltf(generated, monkeypatch):
+    from opted_student.bc import Evaluator
+    bank, renderer = generated
+    config = vavam_config(**SMALL)
+    evaluator = Evaluator(LogSamples(bank, config), renderer, 48)
+    model = build_student(config)
+    truth = torch.as_tensor(evaluator.obs.speed, dtype=torch.float32)
+    # An estimate 0.5 m/s fast on every sample, in the evaluator's sample order: MAE 0.5, r = 1.
+    calls = iter(range(0, evaluator.obs.batch, 128))
+    monkeypatch.setattr(model, 'estimate_speed',
+                        lambda latent: truth[next(calls):][:len(latent)] + 0.5)
+    mae, corr = evaluator.speed_error(model)
+    assert mae == pytest.approx(0.5, abs=1e-5) and corr == pytest.approx(1.0, abs=1e-6)
+    with pytest.raises(ValueError, match='ego_motion'):
+        evaluator.speed_error(build_student(ltf_config(**SMALL)))

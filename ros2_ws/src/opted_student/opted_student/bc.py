@@ -9,6 +9,7 @@ curve.png and student.pt; re-running the same command resumes.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -25,7 +26,7 @@ from opted_student.data import LogSamples, ade, constant_velocity
 from opted_student.models import (build_student, ltf_config, measurements_to_tensors,
                                   save_student, vavam_config)
 
-SETTINGS = ('student', 'scenes', 'batch', 'lr', 'width', 'seed', 'randomize')
+SETTINGS = ('student', 'scenes', 'batch', 'lr', 'width', 'seed', 'randomize', 'ground_texture')
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,6 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--lr', type=float, default=5e-4, help='(action student: 1e-3 is usual)')
     p.add_argument('--width', type=int, default=32,
                    help='channels of the first conv layer (action student: token width)')
+    p.add_argument('--ground-texture', type=float, default=None,
+                   help="the camera's world-anchored ground texture contrast "
+                        '(CameraSpec.ground_texture; default: the student\'s, 0.15 for vavam, '
+                        '0 for ltf)')
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--randomize', type=int, default=1,
                    help='1: random appearance per training sample, 0: canonical look')
@@ -73,6 +78,21 @@ class Evaluator:
                  for lo in range(0, self.obs.batch, 128)]
         model.train(was)
         return ade(np.concatenate(preds), self.target, self.times)
+
+    @torch.inference_mode()
+    def speed_error(self, model) -> tuple[float, float]:
+        """An ego-motion student's speed read off the video against the measured speed on the
+        same samples: (mean absolute error in m/s, correlation)."""
+        if not getattr(model.config, 'ego_motion', False):
+            raise ValueError(f'speed_error: a {model.config.kind} student without ego_motion '
+                             f'does not estimate its speed')
+        was = model.training
+        model.eval()
+        est = torch.cat([model.estimate_speed(model.encode(self.obs.take(
+            slice(lo, lo + 128)).frames)) for lo in range(0, self.obs.batch, 128)]).numpy()
+        model.train(was)
+        speed = np.asarray(self.obs.speed, np.float64)
+        return float(np.abs(est - speed).mean()), float(np.corrcoef(est, speed)[0, 1])
 
 
 def plot_curve(log_path: Path, png: Path):
@@ -110,11 +130,15 @@ def main(argv=None) -> int:
         return pretrain_action_student(args)
     torch.set_num_threads(args.threads)
     run = args.run_dir
+    make_config = ltf_config if args.student == 'ltf' else vavam_config
+    if args.ground_texture is None:
+        args.ground_texture = make_config().camera.ground_texture
     settings = {k: getattr(args, k) for k in SETTINGS}
     if not pin_settings(run, settings, 'pretrain-student'):
         return 2
 
-    config = (ltf_config if args.student == 'ltf' else vavam_config)(width=args.width)
+    config = make_config(width=args.width, camera=dataclasses.replace(
+        make_config().camera, ground_texture=args.ground_texture))
     train_scenes = load_scene_set(args.scenes, progress=True)
     eval_scenes = load_scene_set(args.eval_scenes)
     target_scenes = load_scene_set(args.target_scenes)

@@ -122,3 +122,33 @@ def noise_texture(config: RasterConfig, height: int, width: int) -> np.ndarray:
     fresh noise."""
     rng = np.random.default_rng(config.noise_seed)
     return rng.standard_normal((height + NOISE_MARGIN, 3 * (width + NOISE_MARGIN)), np.float32)
+
+
+def ground_texture(config: RasterConfig) -> np.ndarray:
+    """(levels, N, N) float32 mip pyramid of the world-anchored ground texture, N =
+    config.texture_tile_cells; level k holds (N >> k) cells of texture_cell_m 2^k in its top-left
+    corner, each the mean of four level-(k - 1) cells. Level 0 sums texture_octaves octaves of
+    periodic, bilinearly interpolated value noise of equal amplitude (cells 1, 2, 4, ... level-0
+    cells wide), normalised to zero mean and unit std; it tiles the map without seams."""
+    n = config.texture_tile_cells
+    rng = np.random.default_rng(config.texture_seed)
+    base = np.zeros((n, n))
+    for octave in range(config.texture_octaves):
+        cells = n >> octave
+        lattice = rng.standard_normal((cells, cells))
+        x = (np.arange(n) + 0.5) / (1 << octave) - 0.5
+        i0 = np.floor(x).astype(np.int64)
+        frac = x - i0
+        i0, i1 = i0 % cells, (i0 + 1) % cells
+        rows = lattice[i0] * (1 - frac)[:, None] + lattice[i1] * frac[:, None]
+        base += rows[:, i0] * (1 - frac)[None, :] + rows[:, i1] * frac[None, :]
+    base = (base - base.mean()) / base.std()
+    levels = n.bit_length() - 2          # down to 4 x 4 cells
+    pyramid = np.zeros((levels, n, n), np.float32)
+    pyramid[0] = base
+    for k in range(1, levels):
+        m = n >> k
+        prev = pyramid[k - 1, :2 * m, :2 * m]
+        pyramid[k, :m, :m] = 0.25 * (prev[0::2, 0::2] + prev[1::2, 0::2] + prev[0::2, 1::2]
+                                     + prev[1::2, 1::2])
+    return pyramid

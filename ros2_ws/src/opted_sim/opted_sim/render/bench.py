@@ -3,7 +3,9 @@
 Renders batches of logged ego states (random scenes and steps of every shipped WOMD file) with
 the front camera at 256x128 and at AlpaSim's 512x320, in the canonical look and randomised.
 Prints readable lines, then one JSON object as the last line (keys fps_256x128, fps_512x320,
-fps_256x128_randomised, fps_512x320_randomised, scenes, batch).
+fps_256x128_randomised, fps_512x320_randomised, fps_256x128_textured, fps_512x320_textured
+(canonical look with CameraSpec.ground_texture = 0.15, the VaVAM-like student's camera),
+scenes, batch).
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ from opted_sim.scenes.sources import WOMD_DIR
 from opted_sim.scenes.womd import load_womd_dir
 
 RESOLUTIONS = ((256, 128), (512, 320))
+TEXTURE = 0.15
 
 
 def _frames_per_second(renderer, bank, scenes, steps, ego, camera, seconds, rng) -> float:
@@ -67,8 +70,11 @@ def main(argv=None) -> int:
     result = {}
     for width, height in RESOLUTIONS:
         camera = CameraSpec(width_px=width, height_px=height)
-        for look, look_rng in (('', None), ('_randomised', np.random.default_rng(1))):
-            fps = _frames_per_second(renderer, bank, index, steps, ego, camera, args.seconds,
+        textured = CameraSpec(width_px=width, height_px=height, ground_texture=TEXTURE)
+        for look, look_rng, cam in (('', None, camera),
+                                    ('_randomised', np.random.default_rng(1), camera),
+                                    ('_textured', None, textured)):
+            fps = _frames_per_second(renderer, bank, index, steps, ego, cam, args.seconds,
                                      look_rng)
             result[f'fps_{width}x{height}{look}'] = round(fps, 1)
             print(f'{width}x{height} {look[1:] or "canonical":>10}: {fps:10,.0f} frames/s')

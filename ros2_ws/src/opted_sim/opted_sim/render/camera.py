@@ -45,6 +45,11 @@ class CameraSpec:
         'doc': 'rad, optical axis tilt, positive looks down (about 5 degrees)'})
     near_m: float = field(default=0.1, metadata={
         'doc': 'm, near clipping plane: geometry closer along the optical axis is cut away'})
+    ground_texture: float = field(default=0.0, metadata={
+        'doc': 'contrast of the world-anchored ground texture this camera resolves (asphalt '
+               'grain and patches, grass), relative brightness per unit of texture std; 0 draws '
+               'the ground flat-shaded. The texture is fixed in the map, so the ground shows the '
+               "ego's motion as optical flow, as real asphalt does (RasterConfig.texture_*)"})
 
     def __post_init__(self):
         if self.width_px < 1 or self.height_px < 1:
@@ -53,6 +58,9 @@ class CameraSpec:
             raise ValueError(f'CameraSpec {self.name}: hfov_deg must lie in (0, 170)')
         if self.near_m <= 0.0:
             raise ValueError(f'CameraSpec {self.name}: near_m must be positive')
+        if not 0.0 <= self.ground_texture <= 1.0:
+            raise ValueError(f'CameraSpec {self.name}: ground_texture must lie in [0, 1], got '
+                             f'{self.ground_texture}')
 
     @property
     def focal_px(self) -> float:

@@ -65,6 +65,15 @@ class RasterConfig:
                    'and bottom of the glass cabin (of the height), cabin length and width'})
     max_distance_m: float = field(default=100.0, metadata={
         'doc': 'm, geometry farther than this from the camera is not drawn (fog hides the cut)'})
+    texture_cell_m: float = field(default=0.25, metadata={
+        'doc': 'm, finest cell of the world-anchored ground texture (CameraSpec.ground_texture)'})
+    texture_octaves: int = field(default=5, metadata={
+        'doc': 'octaves of value noise summed into the ground texture, cell sizes doubling from '
+               'texture_cell_m (5: patches from 0.25 m to 4 m)'})
+    texture_tile_cells: int = field(default=256, metadata={
+        'doc': 'cells along each side of the texture tile repeated over the map (a power of 2; '
+               '256 x 0.25 m = 64 m)'})
+    texture_seed: int = field(default=1, metadata={'doc': 'seed of the ground texture'})
     # ----------------------------------------------------------------- canonical look
     sky_horizon_rgb: RGB = _rgb((205, 215, 228), 'sky at the horizon and the haze of distance')
     sky_zenith_rgb: RGB = _rgb((95, 140, 205), 'sky overhead')
@@ -121,5 +130,10 @@ class RasterConfig:
             raise ValueError('RasterConfig.vehicle_rgb must hold whole RGB triples')
         if self.dash_m <= 0 or self.dash_gap_m < 0:
             raise ValueError('RasterConfig: dash_m must be positive and dash_gap_m >= 0')
+        tile = self.texture_tile_cells
+        if tile < 4 or tile & (tile - 1) or self.texture_cell_m <= 0 or \
+                not 1 <= self.texture_octaves <= tile.bit_length() - 2:
+            raise ValueError('RasterConfig: texture_tile_cells must be a power of 2 >= 4, '
+                             'texture_cell_m positive and texture_octaves in 1..log2(tile) - 1')
         if self.max_distance_m <= 0 or self.fog_distance_m <= 0:
             raise ValueError('RasterConfig: max_distance_m and fog_distance_m must be positive')

@@ -169,9 +169,13 @@ def main(argv=None) -> int:
     parser.add_argument('--height', type=int, default=320, help='px, camera image height')
     parser.add_argument('--seed', type=int, default=0, help='seed of the randomised looks')
     parser.add_argument('--noise', action='store_true', help='show the sensor noise too')
+    parser.add_argument('--ground-texture', type=float, default=0.0,
+                        help="the camera's world-anchored ground texture contrast "
+                             '(CameraSpec.ground_texture; 0: flat-shaded ground)')
     args = parser.parse_args(argv)
     scenes, steps, notes = _examples(args)
-    camera = CameraSpec(width_px=args.width, height_px=args.height)
+    camera = CameraSpec(width_px=args.width, height_px=args.height,
+                        ground_texture=args.ground_texture)
     config = RasterConfig() if args.noise else RasterConfig(random_noise_std=0.0)
     sheet = contact_sheet(scenes, steps, notes, camera, config, args.seed)
     out = Path(args.out)

@@ -11,7 +11,8 @@ Per frame and camera the kernel
    1/z buffer: back faces are skipped, faces are shaded by the sun, fogged by depth, clipped and
    scan-converted; 1/z is affine in the pixel coordinates on a plane, so the depth test costs
    one add per pixel. Ground never occludes a box (the camera is above the road), so the ground
-   needs no depth;
+   needs no depth; before the boxes, a camera with `ground_texture` > 0 modulates every ground
+   pixel by a map-fixed, mip-mapped texture (_texture_ground);
 4. optionally adds sensor noise sampled from a fixed texture at a random offset.
 
 Pixels are sampled at their centres (integer coordinates, camera.py), one sample per pixel.
@@ -27,7 +28,8 @@ import numpy as np
 
 from opted_sim.bank import SceneBank
 from opted_sim.render.appearance import (
-    NOISE_MARGIN, Appearance, canonical_appearance, noise_texture, random_appearance,
+    NOISE_MARGIN, Appearance, canonical_appearance, ground_texture, noise_texture,
+    random_appearance,
 )
 from opted_sim.render.camera import CameraSpec, check_rig
 from opted_sim.render.config import RasterConfig
@@ -39,6 +41,7 @@ _VEHICLE = int(AgentType.VEHICLE)
 _OFFROAD, _NUM_GROUND = int(Ground.OFFROAD), len(Ground)
 _GLASS, _LIGHT, _VEHICLE_BODY = int(Body.GLASS), int(Body.LIGHT), int(Body.VEHICLE)
 _UNDERBODY, _TAIL_LIGHT = int(Body.UNDERBODY), int(Body.TAIL_LIGHT)
+_NO_TEXTURE = np.zeros((2, 4, 4), np.float32)   # what the kernel gets when no camera textures
 _BODY_FOR_TYPE = np.array([Body.UNKNOWN_AGENT, -1, Body.PEDESTRIAN, Body.CYCLIST], np.int64)
 
 
@@ -262,15 +265,67 @@ def _add_noise(img, noise, row, column, std):
             pixels[i] = np.uint8(min(np.float32(255.0), max(np.float32(0.0), value)))
 
 
+@numba.njit(cache=True, inline='always')
+def _texel(texture, level, x, y):
+    """Bilinear sample of pyramid level `level` at (x, y) in its cells (centres at + 0.5),
+    wrapping around the tile."""
+    mask = (texture.shape[1] >> level) - 1
+    fx, fy = math.floor(x - 0.5), math.floor(y - 0.5)
+    ax, ay = x - 0.5 - fx, y - 0.5 - fy
+    i0, j0 = int(fx) & mask, int(fy) & mask
+    i1, j1 = (i0 + 1) & mask, (j0 + 1) & mask
+    lev = texture[level]
+    return ((lev[j0, i0] * (1.0 - ax) + lev[j0, i1] * ax) * (1.0 - ay)
+            + (lev[j1, i0] * (1.0 - ax) + lev[j1, i1] * ax) * ay)
+
+
+@numba.njit(cache=True)
+def _texture_ground(img, texture, cell_m, contrast, rot, cam, fx, fy, cx, cy, cp, sp, fog_m):
+    """Modulate every ground pixel's brightness by the map-fixed texture where its ray meets the
+    road plane, before any box is drawn (so every pixel below the horizon is ground). Flat road,
+    no roll: a row's ray parameter t is one number and the ground point is affine in the column.
+    The mip level follows the pixel's ground footprint (the larger of its across- and along-row
+    extents), trilinearly, so distant ground does not shimmer; contrast fades with the fog."""
+    height, width = img.shape[0], img.shape[1]
+    levels = texture.shape[0]
+    for v in range(height):
+        yn = (v - cy) / fy
+        up = -yn * cp - sp
+        if up >= -1e-9:
+            continue
+        t = cam[4] / -up
+        gain = contrast * math.exp(-t / fog_m)
+        footprint = max(t / fx, t * t * cp / (cam[4] * fy))
+        lod = min(max(math.log2(max(footprint / cell_m, 1e-9)), 0.0), levels - 1.0)
+        k0 = min(int(lod), levels - 2)
+        blend = lod - k0
+        # ground point of column u: (x0 + du_x u, y0 + du_y u) in level-0 cells
+        scale = t / cell_m
+        x0 = (cam[2] + t * (rot[1, 0] * yn + rot[2, 0] - rot[0, 0] * cx / fx)) / cell_m
+        y0 = (cam[3] + t * (rot[1, 1] * yn + rot[2, 1] - rot[0, 1] * cx / fx)) / cell_m
+        du_x, du_y = scale * rot[0, 0] / fx, scale * rot[0, 1] / fx
+        s0, s1 = 1.0 / (1 << k0), 1.0 / (2 << k0)
+        if gain * 4.0 < 0.5 / 255.0:    # the texture's +-4 std change no level here
+            continue
+        for u in range(width):
+            x, y = x0 + du_x * u, y0 + du_y * u
+            value = _texel(texture, k0, x * s0, y * s0)
+            if blend > 0.0:
+                value += (_texel(texture, k0 + 1, x * s1, y * s1) - value) * blend
+            g = 1.0 + gain * value
+            for ch in range(3):
+                img[v, u, ch] = np.uint8(min(255.0, max(0.0, img[v, u, ch] * g + 0.5)))
+
+
 @numba.njit(cache=True)
 def _render_kernel(tri, tri_material, chunk_offsets, chunk_centre, chunk_radius, world_chunks,
                    boxes, box_body, box_light, world_boxes, agent_height, world_agents,
                    agent_frame, agent_type, agent_offset, ego_agent, light_states,
                    frame_world, frame_scene, frame_light, steps, ego, cams, body_for_type,
                    ground_rgb, sky_rgb, body_rgb, sun, ambient, diffuse, fog_m, noise_std,
-                   noise_offset, noise, params, out):
+                   noise_offset, noise, texture, params, out):
     num_frames, num_cams, height, width = out.shape[0], out.shape[1], out.shape[2], out.shape[3]
-    max_distance, profile = params[0], params[1:]
+    max_distance, profile = params[0], params[1:5]
     num_paint = body_rgb.shape[1] - _VEHICLE_BODY
     zbuf = np.zeros((height, width), np.float32)
     row_rgb = np.zeros((height, _NUM_GROUND, 3), np.uint8)
@@ -345,6 +400,9 @@ def _render_kernel(tri, tri_material, chunk_offsets, chunk_centre, chunk_radius,
                         pu[j] = fx * qx[j] / qz[j] + cx
                         pv[j] = fy * qy[j] / qz[j] + cy
                     _fill_ground(img, row_rgb, tri_material[i], pu, pv, m)
+            if cams[k, 10] > 0.0:
+                _texture_ground(img, texture, params[5], cams[k, 10], rot, cam, fx, fy, cx, cy,
+                                cp, sp, fog_m[f])
             # ---------------------------------------------------------------- boxes
             zbuf[:, :] = 0.0
             for i in range(world_boxes[w], world_boxes[w + 1]):
@@ -433,6 +491,7 @@ class Rasterizer:
         self._world: _World | None = None
         self._banks: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
         self._noise = np.zeros((0, 0), np.float32)
+        self._texture: np.ndarray | None = None
         self.add_scenes(scenes)
 
     def add_scenes(self, scenes: Iterable[Scene]) -> None:
@@ -514,10 +573,13 @@ class Rasterizer:
                 self._noise.shape[1] < 3 * (width + NOISE_MARGIN):
             self._noise = noise_texture(self.config, height, width)
         cams = np.array([(c.x_m, c.y_m, c.z_m, c.yaw_rad, c.pitch_rad, c.focal_px, c.focal_px,
-                          (c.width_px - 1) / 2.0, (c.height_px - 1) / 2.0, c.near_m)
-                         for c in cameras])
+                          (c.width_px - 1) / 2.0, (c.height_px - 1) / 2.0, c.near_m,
+                          c.ground_texture) for c in cameras])
         cfg, wd = self.config, self._world
-        params = np.array([cfg.max_distance_m, *cfg.vehicle_profile])
+        params = np.array([cfg.max_distance_m, *cfg.vehicle_profile, cfg.texture_cell_m])
+        textured = any(c.ground_texture > 0 for c in cameras)
+        if textured and self._texture is None:
+            self._texture = ground_texture(cfg)
         _render_kernel(wd.tri, wd.tri_material, wd.chunk_offsets, wd.chunk_centre,
                        wd.chunk_radius, wd.world_chunks, wd.boxes, wd.box_body, wd.box_light,
                        wd.world_boxes, wd.agent_height, wd.world_agents, bank.agent_frame,
@@ -525,4 +587,5 @@ class Rasterizer:
                        frame_world, scenes, frame_light, steps, ego, cams, _BODY_FOR_TYPE,
                        np.ascontiguousarray(look.ground), np.ascontiguousarray(look.sky),
                        np.ascontiguousarray(look.body), look.sun, look.ambient, look.diffuse,
-                       look.fog_m, look.noise_std, look.noise_offset, self._noise, params, out)
+                       look.fog_m, look.noise_std, look.noise_offset, self._noise,
+                       self._texture if textured else _NO_TEXTURE, params, out)
