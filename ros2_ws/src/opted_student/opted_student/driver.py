@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from opted_sim.bank import SceneBank
+from opted_sim.closed_loop import drive, evaluate
 from opted_sim.control.mpc import MPCConfig, PlanError, TrackingMPC
 from opted_sim.render.interface import Renderer
 from opted_sim.simulator import Simulator
@@ -82,3 +84,14 @@ class CameraStudentDriver:
             self.fallbacks += int(result.status != 0)
             actions[i] = (result.accel, result.steer)
         return actions, np.zeros_like(actions)
+
+
+def score_student(model, renderer: Renderer, bank: SceneBank,
+                  mpc_config: MPCConfig = MPCConfig()) -> dict:
+    """Closed-loop metrics (opted_sim.closed_loop.evaluate) of a camera student driving every
+    ego-episode of `bank` through the renderer and the MPC, with the controller's fallback commands
+    and refused plans counted ('mpc_fallbacks', 'plans_rejected')."""
+    driver = CameraStudentDriver(model, renderer, mpc_config)
+    out = evaluate(drive(bank, driver))
+    out['mpc_fallbacks'], out['plans_rejected'] = driver.fallbacks, driver.rejected
+    return out

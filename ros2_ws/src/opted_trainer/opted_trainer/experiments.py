@@ -47,13 +47,12 @@ def _latency_ms(model, obs, repeats: int = 30) -> float:
 
 def evaluate_student(model, renderer, eval_spec: str, pretrain_spec: str) -> dict:
     """Closed-loop metrics on eval_spec, open-loop ADE@3 s there and on pretrain_spec, latency."""
-    from opted_sim.closed_loop import drive, evaluate
     from opted_sim.scenes.sources import load_scene_set
     from opted_student.bc import Evaluator
     from opted_student.data import LogSamples
-    from opted_student.driver import CameraStudentDriver
+    from opted_student.driver import score_student
     bank = pack_scenes(load_scene_set(eval_spec))
-    out = evaluate(drive(bank, CameraStudentDriver(model, renderer)))
+    out = score_student(model, renderer, bank)
     target = Evaluator(LogSamples(bank, model.config), renderer, 512)
     pretrain = Evaluator(LogSamples(pack_scenes(load_scene_set(pretrain_spec)), model.config),
                          renderer, 512)
@@ -344,11 +343,10 @@ def controller_experiment(argv=None) -> int:
     p.add_argument('--scenes', default='womd:test')
     p.add_argument('--out', default='controller')
     args = p.parse_args(argv)
-    from opted_sim.closed_loop import drive, evaluate
     from opted_sim.control.mpc import MPCConfig
     from opted_sim.render.rasterizer import Rasterizer
     from opted_sim.scenes.sources import load_scene_set
-    from opted_student.driver import CameraStudentDriver
+    from opted_student.driver import score_student
     from opted_student.models import load_student
     torch.set_num_threads(1)
     started = time.perf_counter()
@@ -358,9 +356,7 @@ def controller_experiment(argv=None) -> int:
     for label, path in (('base', args.before), ('+ OPTED', args.after)):
         model, _ = load_student(path)
         for fc in (False, True):
-            driver = CameraStudentDriver(model, renderer, MPCConfig(friction_circle=fc))
-            out = evaluate(drive(bank, driver))
-            out['mpc_fallbacks'], out['plans_rejected'] = driver.fallbacks, driver.rejected
+            out = score_student(model, renderer, bank, MPCConfig(friction_circle=fc))
             rows[f"VaVAM {label}, {'friction circle' if fc else 'no friction circle'}"] = {
                 m: float(v) for m, v in out.items() if isinstance(v, (int, float))}
     _write_table(args.out, f'Controller ablation on {args.scenes}', argv, 'controller', rows,

@@ -18,14 +18,13 @@ from pathlib import Path
 import torch
 
 from opted_sim.bank import BankConfig, pack_scenes
-from opted_sim.closed_loop import drive, evaluate
 from opted_sim.control.mpc import MPCConfig
 from opted_sim.metrics import write_json
 from opted_sim.paths import repo_root
 from opted_sim.render.rasterizer import Rasterizer
 from opted_sim.run_folder import pin_settings, save_figure
 from opted_sim.scenes.sources import load_scene_set
-from opted_student.driver import CameraStudentDriver
+from opted_student.driver import CameraStudentDriver, score_student
 from opted_student.models import load_student, save_student
 from opted_teacher.lambda_labeller import lambda_from_checkpoint
 from opted_trainer.opted import LABEL_WINDOWS, METHODS, OptedConfig, OptedTrainer
@@ -62,8 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def score(model, renderer, scenes_spec: str, mpc: MPCConfig) -> dict:
-    bank = pack_scenes(load_scene_set(scenes_spec))
-    return evaluate(drive(bank, CameraStudentDriver(model, renderer, mpc)))
+    return score_student(model, renderer, pack_scenes(load_scene_set(scenes_spec)), mpc)
 
 
 def plot_curve(log: Path, png: Path):

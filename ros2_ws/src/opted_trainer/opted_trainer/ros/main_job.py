@@ -67,10 +67,9 @@ def closed_loop_scores(checkpoints: dict[str, Path], scenes: list | str,
     import torch
 
     from opted_sim.bank import pack_scenes
-    from opted_sim.closed_loop import drive, evaluate
     from opted_sim.render.rasterizer import Rasterizer
     from opted_sim.scenes.sources import load_scene_set
-    from opted_student.driver import CameraStudentDriver
+    from opted_student.driver import score_student
     from opted_student.models import load_student
     torch.set_num_threads(threads)
     scenes = load_scene_set(scenes) if isinstance(scenes, str) else scenes
@@ -78,8 +77,8 @@ def closed_loop_scores(checkpoints: dict[str, Path], scenes: list | str,
     out = {}
     for name, path in checkpoints.items():
         model = load_student(path)[0]
-        out[name] = {k: float(v) for k, v in evaluate(drive(
-            bank, CameraStudentDriver(model, renderer))).items() if isinstance(v, (int, float))}
+        out[name] = {k: float(v) for k, v in score_student(model, renderer, bank).items()
+                     if isinstance(v, (int, float))}
     return out
 
 
