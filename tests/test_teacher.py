@@ -115,6 +115,24 @@ def test_resumed_training_matches_uninterrupted_training(tmp_path):
     np.testing.assert_array_equal(straight.sim.state.ego, resumed.sim.state.ego)
 
 
+def test_update_gradients_do_not_depend_on_the_chunk_split():
+    # PPOTrainer.chunk only splits each minibatch's forward and backward passes.
+    torch.set_num_threads(1)
+    bank = pack_scenes([_accelerating_scene(), scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])
+    config = PPOConfig(num_envs=4, rollout_steps=16, minibatches=2, seed=3)
+    runs = []
+    for chunk in (10 ** 9, 5):                       # whole minibatches of 32 rows; 5+5+...+2
+        trainer = PPOTrainer(Simulator(bank, 4, SimConfig(max_agents=4, max_roads=8)),
+                             DenseRouteReward(), config, TeacherConfig(width=16, heads=2))
+        trainer.chunk = chunk
+        runs.append((trainer, [trainer.train_iteration() for _ in range(2)]))
+    (whole, whole_stats), (split, split_stats) = runs
+    for a, b in zip(whole.model.state_dict().values(), split.model.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    for key in ('approx_kl', 'clipfrac', 'policy_loss', 'value_loss', 'entropy'):
+        assert split_stats[-1][key] == pytest.approx(whole_stats[-1][key], rel=1e-4, abs=1e-7)
+
+
 def test_value_warmup_moves_only_the_value_head_and_fits_it():
     torch.set_num_threads(1)
     bank = pack_scenes([_accelerating_scene(), scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])
@@ -219,6 +237,38 @@ def test_attention_inference_equals_the_module_forward():
     bound = 2 * (mean.double() - exact).abs().max() + 1e-6 * exact.abs().max()
     assert (fast_mean.double() - exact).abs().max() <= bound
     torch.testing.assert_close(fast_log_std, log_std)
+
+
+def test_folded_attention_equals_the_reference_forward_and_its_gradients():
+    import copy
+    model = _randomised(build_teacher(TeacherConfig(width=32, heads=4)))
+    torch.manual_seed(3)
+    agent_mask = torch.rand(64, 5) < 0.5
+    agent_mask[0], agent_mask[1] = True, False
+    road_mask = torch.rand(64, 7) < 0.7
+    road_mask[1:3] = False
+    obs = {'ego': torch.randn(64, 9), 'agents': torch.randn(64, 5, 7), 'agent_mask': agent_mask,
+           'roads': torch.randn(64, 7, 7), 'road_type': torch.randint(-1, 10, (64, 7)),
+           'road_mask': road_mask}
+    exact_model = copy.deepcopy(model).double()
+    exact_obs = {k: v.double() if v.is_floating_point() else v for k, v in obs.items()}
+
+    def outputs_and_gradients(module, inputs, folded):
+        mean, _, value, _ = module(inputs, None, folded)
+        loss = (mean * torch.linspace(-1, 1, 2, dtype=mean.dtype)).sum() + value.square().sum()
+        return [mean, value] + list(torch.autograd.grad(loss, list(module.parameters()),
+                                                        allow_unused=True))
+
+    exact = outputs_and_gradients(exact_model, exact_obs, False)
+    reference = outputs_and_gradients(model, obs, False)
+    folded = outputs_and_gradients(model, obs, True)
+    for e, r, f in zip(exact, reference, folded):
+        if e is None:                                # log_std: not in this loss
+            assert r is None and f is None
+            continue
+        # Float32 rounding: as close to the float64 reference as the float32 reference is.
+        bound = 2 * (r.double() - e).abs().max() + 1e-6 * e.abs().max()
+        assert (f.double() - e).abs().max() <= bound
 
 
 class _ModuleTeacher:

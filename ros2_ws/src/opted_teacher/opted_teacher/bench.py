@@ -16,7 +16,7 @@ from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig, Simulator
 from opted_teacher.lambda_labeller import Lambda, TorchTeacher, teacher_sim_config
 from opted_teacher.policy import TeacherConfig, build_teacher, load_teacher
-from opted_teacher.ppo import PPOConfig, PPOTrainer
+from opted_teacher.ppo import PPOConfig, PPOTrainer, keep_freed_memory
 
 SHIPPED_TEACHER = repo_root() / 'checkpoints' / 'teacher-attention' / 'teacher.pt'
 
@@ -50,6 +50,7 @@ def ppo(argv=None) -> int:
     p.add_argument('--num-envs', type=int, default=256)
     p.add_argument('--iterations', type=int, default=3)
     args = p.parse_args(argv)
+    keep_freed_memory()
     sim = _simulator(args, args.num_envs)
     trainer = PPOTrainer(sim, DenseRouteReward(), PPOConfig(num_envs=args.num_envs),
                          TeacherConfig(width=args.width))

@@ -4,7 +4,9 @@
   cross-attends separately to the agent tokens and to the map tokens (masked, with a learned
   always-valid null token so empty scenes are well defined); no recurrence; a diagonal Gaussian
   head over normalised (acceleration, steering) with a learned state-independent log-std; a value
-  head. Input normalisation (running mean/std of every feature) lives inside the module.
+  head. Input normalisation (running mean/std of every feature) lives inside the module. Its
+  forward folds each token MLP's last Linear into the attention (`CrossAttention.folded`, the
+  same function); `forward(..., folded=False)` is the literal form.
 - `PufferBaseline` (the PufferDrive network): per-block Linear-LayerNorm-Linear encoders, max-pool
   over partners and roads, an LSTM cell of 256 carried across steps.
 
@@ -92,10 +94,67 @@ class CrossAttention(nn.Module):
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])
         return self.out(out.transpose(1, 2).reshape(b, w))
 
+    def folded(self, query, hidden, mask, last: nn.Linear):
+        """forward(query, last(hidden), mask), the same function (equal up to float32 rounding)
+        without the tokens: the tokens' last Linear and the key and value projections are linear
+        and there is one query, so they fold into per-query vectors. The score of token t_j =
+        W2 u_j + b2 in head h is <q_h, Wk_h t_j + bk_h> / sqrt(d) = <g_h, u_j> + c_h with
+        g_h = W2^T Wk_h^T q_h / sqrt(d), and the head's output is Wv_h m_h + bv_h with
+        m_h = sum_j p_hj t_j = W2 (sum_j p_hj u_j) + (1 - p_h0) b2 + p_h0 null (p_h0: the null
+        token's probability). Per token that is two dot products of w per head instead of the
+        w x w and w x 2w products (forward and backward about 2.5x faster in PPO's update).
+        hidden: (B, n, w), the token MLP's features before `last`."""
+        b, n, w = hidden.shape
+        h, d = self.heads, w // self.heads
+        wk, wv = self.kv.weight[:w].view(h, d, w), self.kv.weight[w:].view(h, d, w)
+        bk, bv = self.kv.bias[:w].view(h, d), self.kv.bias[w:]
+        null = self.null.reshape(w)
+        q = self.q(query).view(b, h, d) * (1.0 / math.sqrt(d))
+        qk = torch.einsum('bhd,hdi->bhi', q, wk)          # (B, h, w): score over a token t
+        shift = (q * bk).sum(-1)                            # (B, h), every token's bk term
+        pooled, p_null = _PooledAttention.apply(hidden, qk @ last.weight, shift + qk @ last.bias,
+                                                shift + qk @ null, mask)
+        p_null = p_null[..., None]                          # (B, h, 1)
+        mixed = pooled @ last.weight.t() + (1 - p_null) * last.bias + p_null * null   # m_h
+        out = torch.einsum('bhi,hdi->bhd', mixed, wv).reshape(b, w) + bv
+        return self.out(out)
+
+
+class _PooledAttention(torch.autograd.Function):
+    """Softmax attention of one query per head over hidden features u (B, n, w), scores
+    <g_h, u_j> + c_h (g: (B, h, w), c: (B, h)) for the unmasked tokens and s_h (B, h) for an
+    always-valid null token -> (sum_j p_hj u_j (B, h, w), the null token's p_h0 (B, h)). Its
+    backward is autograd's, written out so that the gradient of u is one batched product."""
+
+    @staticmethod
+    def forward(ctx, hidden, g, shift, null_score, mask):
+        scores = torch.bmm(hidden, g.transpose(1, 2)).transpose(1, 2) + shift[..., None]
+        scores = scores.masked_fill_(~mask[:, None, :], -math.inf)
+        p = torch.softmax(torch.cat([null_score[..., None], scores], -1), -1)   # (B, h, 1 + n)
+        ctx.save_for_backward(hidden, g, p)
+        return torch.bmm(p[:, :, 1:], hidden), p[:, :, 0]
+
+    @staticmethod
+    def backward(ctx, d_pooled, d_null):
+        hidden, g, p = ctx.saved_tensors
+        d_p = torch.cat([d_null[..., None], torch.bmm(d_pooled, hidden.transpose(1, 2))], -1)
+        d_scores = p * (d_p - (p * d_p).sum(-1, keepdim=True))          # softmax backward
+        d_real = d_scores[:, :, 1:]                                       # 0 where masked
+        d_hidden = torch.bmm(torch.cat([p[:, :, 1:], d_real], 1).transpose(1, 2),
+                             torch.cat([d_pooled, g], 1))
+        return d_hidden, torch.bmm(d_real, hidden), d_real.sum(-1), d_scores[:, :, 0], None
+
 
 def _road_inputs(obs, norm):
     one_hot = F.one_hot(obs['road_type'].long().clamp(0, NUM_ROAD_TYPES - 1), NUM_ROAD_TYPES)
     return torch.cat([norm(obs['roads']), one_hot.to(obs['roads'].dtype)], -1)
+
+
+def _hidden(encoder: nn.Sequential, x):
+    """A token MLP's features before its last Linear."""
+    for layer in encoder[:-1]:
+        x = layer(x)
+    return x
 
 
 class AttentionTeacher(nn.Module):
@@ -124,17 +183,26 @@ class AttentionTeacher(nn.Module):
         self.agent_norm.update(obs['agents'], obs['agent_mask'])
         self.road_norm.update(obs['roads'], obs['road_mask'])
 
-    def features(self, obs):
+    def features(self, obs, folded: bool = True):
+        """The trunk's output (B, w). folded: the cross-attentions take the token MLPs' hidden
+        features (`CrossAttention.folded`, the fast form); False: the tokens themselves
+        (`CrossAttention.forward`, the reference form)."""
         ego = self.ego_enc(self.ego_norm(obs['ego']))
-        agents = self.agent_enc(self.agent_norm(obs['agents']))
-        roads = self.road_enc(_road_inputs(obs, self.road_norm))
-        a = self.to_agents(ego, agents, obs['agent_mask'].bool())
-        r = self.to_roads(ego, roads, obs['road_mask'].bool())
+        agents = _hidden(self.agent_enc, self.agent_norm(obs['agents']))
+        roads = _hidden(self.road_enc, _road_inputs(obs, self.road_norm))
+        agent_mask, road_mask = obs['agent_mask'].bool(), obs['road_mask'].bool()
+        if folded:
+            a = self.to_agents.folded(ego, agents, agent_mask, self.agent_enc[-1])
+            r = self.to_roads.folded(ego, roads, road_mask, self.road_enc[-1])
+        else:
+            a = self.to_agents(ego, self.agent_enc[-1](agents), agent_mask)
+            r = self.to_roads(ego, self.road_enc[-1](roads), road_mask)
         return self.trunk(torch.cat([ego, a, r], -1))
 
-    def forward(self, obs, state=None):
-        """-> (mean (B, 2), log_std (2,), value (B,), state); state is unused (no recurrence)."""
-        h = self.features(obs)
+    def forward(self, obs, state=None, folded: bool = True):
+        """-> (mean (B, 2), log_std (2,), value (B,), state); state is unused (no recurrence).
+        folded: see `features`."""
+        h = self.features(obs, folded)
         return self.mean(h), self.log_std, self.value(h).squeeze(-1), state
 
     def initial_state(self, batch: int):

@@ -70,6 +70,23 @@ def gae(rewards, values, next_values, episode_end, gamma: float, lam: float):
     return adv, adv + values
 
 
+def keep_freed_memory():
+    """Process-wide: glibc's malloc keeps freed memory (up to 1 GiB at the top of the heap) for
+    reuse and serves blocks below 32 MiB from the heap. PPO's update frees and allocates
+    activations of a few MiB on every pass (`PPOTrainer.chunk`); with glibc's default, adaptive
+    thresholds many come back as fresh pages (~100k page faults, ~20 % of an update on one core).
+    Call it from a training process's entry point; a no-op where the C library is not glibc."""
+    import ctypes
+    try:
+        libc = ctypes.CDLL('libc.so.6')
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3          # <malloc.h>
+    mallopt(m_mmap_threshold, 32 << 20)
+    mallopt(m_trim_threshold, 1 << 30)
+
+
 def obs_to_torch(obs) -> dict:
     return {'ego': torch.from_numpy(obs.ego), 'agents': torch.from_numpy(obs.agents),
             'agent_mask': torch.from_numpy(obs.agent_mask),
@@ -87,6 +104,13 @@ class PPOTrainer:
     reward_fn maps Measurements -> (N,) rewards (opted_sim.rewards). Recurrent baselines keep
     their state per env; it is reset with the episode.
     """
+
+    # Rows per forward and backward pass of the update, not its math: a pass over a whole
+    # minibatch (2,048 rows) allocates activations of 33 MiB, which malloc maps fresh from the
+    # system every time (page faults: ~1.5x the update's time); those of 512 rows stay below
+    # 32 MiB, reused from the heap (`keep_freed_memory`; with glibc's default thresholds chunks
+    # still save most of it).
+    chunk = 512
 
     def __init__(self, sim: Simulator, reward_fn: Callable, config: PPOConfig = PPOConfig(),
                  teacher: TeacherConfig = TeacherConfig(), run_dir: str | os.PathLike | None = None):
@@ -183,44 +207,56 @@ class PPOTrainer:
                  'entropy': []}
         size = steps * n
         mb = size // c.minibatches
+        warming = self.iteration < c.value_warmup_iterations
         for _ in range(c.epochs):
             order = torch.from_numpy(self.rng.permutation(size))
             for start in range(0, size - mb + 1, mb):
                 idx = order[start:start + mb]
-                batch = {k: v[idx] for k, v in obs.items()}
-                state = tuple(s[idx] for s in states) if recurrent else None
-                mean, log_std, value, _ = self.model(batch, state)
-                logp = gaussian_log_prob(mean, log_std, actions[idx])
-                ratio = (logp - old_logp[idx]).exp()
-                a = adv[idx]
-                a = (a - a.mean()) / (a.std() + 1e-8)
-                policy_loss = torch.max(-a * ratio,
-                                        -a * ratio.clamp(1 - c.clip, 1 + c.clip)).mean()
-                if c.value_clip > 0:
-                    clipped = old_values[idx] + (value - old_values[idx]).clamp(-c.value_clip,
-                                                                                 c.value_clip)
-                    value_loss = 0.5 * torch.max((value - returns[idx]) ** 2,
-                                                 (clipped - returns[idx]) ** 2).mean()
-                else:
-                    value_loss = 0.5 * ((value - returns[idx]) ** 2).mean()
-                entropy = gaussian_entropy(log_std, len(idx)).mean()
-                warming = self.iteration < c.value_warmup_iterations
-                loss = c.value_coef * value_loss if warming else \
-                    policy_loss + c.value_coef * value_loss - c.entropy_coef * entropy
+                adv_mb = adv[idx]
+                adv_mb = (adv_mb - adv_mb.mean()) / (adv_mb.std() + 1e-8)
                 self.optimiser.zero_grad()
-                loss.backward()
+                # The minibatch's losses are means over its rows: their gradient is accumulated
+                # over chunks of rows (the same sums up to float rounding; see `chunk`).
+                sums = torch.zeros(4)     # policy loss, value loss, approx-KL, clipped ratios
+                for lo in range(0, mb, self.chunk):
+                    rows, a = idx[lo:lo + self.chunk], adv_mb[lo:lo + self.chunk]
+                    batch = {k: v[rows] for k, v in obs.items()}
+                    state = tuple(s[rows] for s in states) if recurrent else None
+                    mean, log_std, value, _ = self.model(batch, state)
+                    logp = gaussian_log_prob(mean, log_std, actions[rows])
+                    log_ratio = logp - old_logp[rows]
+                    ratio = log_ratio.exp()
+                    policy_loss = torch.max(-a * ratio,
+                                            -a * ratio.clamp(1 - c.clip, 1 + c.clip)).sum() / mb
+                    if c.value_clip > 0:
+                        clipped = old_values[rows] + (value - old_values[rows]).clamp(
+                            -c.value_clip, c.value_clip)
+                        value_loss = 0.5 * torch.max((value - returns[rows]) ** 2,
+                                                     (clipped - returns[rows]) ** 2).sum() / mb
+                    else:
+                        value_loss = 0.5 * ((value - returns[rows]) ** 2).sum() / mb
+                    loss = c.value_coef * value_loss if warming else \
+                        policy_loss + c.value_coef * value_loss
+                    if lo == 0:
+                        entropy = gaussian_entropy(log_std, mb).mean()
+                        if not warming:
+                            loss = loss - c.entropy_coef * entropy
+                    loss.backward()
+                    with torch.no_grad():
+                        sums += torch.stack([policy_loss, value_loss,
+                                             ((ratio - 1) - log_ratio).sum() / mb,
+                                             ((ratio - 1).abs() > c.clip).sum() / mb])
                 if warming:                    # only the value head moves (Adam skips None)
                     for name, param in self.model.named_parameters():
                         if not name.startswith('value.'):
                             param.grad = None
                 torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.max_grad_norm)
                 self.optimiser.step()
-                with torch.no_grad():
-                    log_ratio = logp - old_logp[idx]
-                    stats['approx_kl'].append(((ratio - 1) - log_ratio).mean().item())
-                    stats['clipfrac'].append(((ratio - 1).abs() > c.clip).float().mean().item())
-                stats['policy_loss'].append(policy_loss.item())
-                stats['value_loss'].append(value_loss.item())
+                policy_loss, value_loss, approx_kl, clipfrac = sums.tolist()
+                stats['approx_kl'].append(approx_kl)
+                stats['clipfrac'].append(clipfrac)
+                stats['policy_loss'].append(policy_loss)
+                stats['value_loss'].append(value_loss)
                 stats['entropy'].append(entropy.item())
         var = returns.var()
         out = {k: float(np.mean(v)) for k, v in stats.items()}

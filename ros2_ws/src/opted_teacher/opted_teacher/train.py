@@ -21,7 +21,7 @@ from opted_sim.run_folder import pin_settings, save_figure
 from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig, Simulator
 from opted_teacher.policy import TeacherConfig, load_teacher, save_teacher
-from opted_teacher.ppo import PPOConfig, PPOTrainer, write_log_row
+from opted_teacher.ppo import PPOConfig, PPOTrainer, keep_freed_memory, write_log_row
 
 SETTINGS = ('scenes', 'kind', 'reward', 'num_envs', 'rollout_steps', 'max_agents', 'max_roads',
             'width', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed', 'init_from',
@@ -77,6 +77,7 @@ def plot_curve(log_path: Path, png: Path):
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     torch.set_num_threads(args.threads)
+    keep_freed_memory()
     run = args.run_dir
     settings = {k: getattr(args, k) for k in SETTINGS}
     if not pin_settings(run, settings, 'train-teacher'):
