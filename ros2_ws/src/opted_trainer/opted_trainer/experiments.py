@@ -188,10 +188,11 @@ def sample_efficiency(argv=None) -> int:
     from opted_sim.simulator import Simulator
     from opted_teacher.lambda_labeller import teacher_sim_config
     from opted_teacher.policy import load_teacher
-    from opted_teacher.ppo import PPOConfig, PPOTrainer
+    from opted_teacher.ppo import PPOConfig, PPOTrainer, keep_freed_memory
     from opted_trainer.opted import OptedConfig
     from opted_trainer.opted_action import ActionOptedTrainer
     torch.set_num_threads(1)
+    keep_freed_memory()     # RLFT runs PPO updates (see ppo.keep_freed_memory)
     started = time.perf_counter()
     student, payload = load_teacher(args.student)
     teacher, _ = load_teacher(args.teacher)
