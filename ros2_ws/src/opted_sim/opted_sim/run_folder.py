@@ -10,10 +10,12 @@ from pathlib import Path
 from opted_sim.atomic import write_atomic, write_text_atomic
 
 
-def pin_settings(run: str | os.PathLike, settings: dict, prog: str) -> bool:
+def pin_settings(run: str | os.PathLike, settings: dict, prog: str,
+                 implied: dict | None = None) -> bool:
     """Create `run` and record `settings` in its args.json, or, where a run was started there
     before, check them against it. False (having said on stderr which setting differs) when they
-    differ: resuming would mix two runs."""
+    differ: resuming would mix two runs. `implied`: the value a setting had in runs recorded
+    before it existed (so they stay resumable)."""
     run = Path(run)
     run.mkdir(parents=True, exist_ok=True)
     path = run / 'args.json'
@@ -22,8 +24,9 @@ def pin_settings(run: str | os.PathLike, settings: dict, prog: str) -> bool:
         return True
     before = json.loads(path.read_text())
     for key, value in settings.items():
-        if before.get(key) != value:
-            print(f'{prog}: {run} was started with {key}={before.get(key)!r}, not {value!r}; '
+        was = before.get(key, (implied or {}).get(key))
+        if was != value:
+            print(f'{prog}: {run} was started with {key}={was!r}, not {value!r}; '
                   'use another --run-dir', file=sys.stderr)
             return False
     return True

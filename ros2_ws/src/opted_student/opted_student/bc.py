@@ -47,10 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--lr', type=float, default=5e-4, help='(action student: 1e-3 is usual)')
     p.add_argument('--width', type=int, default=32,
                    help='channels of the first conv layer (action student: token width)')
-    p.add_argument('--ground-texture', type=float, default=None,
+    p.add_argument('--ground-texture', type=float, default=0.0,
                    help="the camera's world-anchored ground texture contrast "
-                        '(CameraSpec.ground_texture; default: the student\'s, 0.15 for vavam, '
-                        '0 for ltf)')
+                        '(CameraSpec.ground_texture; 0: flat ground, what the shipped students '
+                        'saw; results/vavam-ground-texture used 0.15)')
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--randomize', type=int, default=1,
                    help='1: random appearance per training sample, 0: canonical look')
@@ -131,10 +131,8 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     run = args.run_dir
     make_config = ltf_config if args.student == 'ltf' else vavam_config
-    if args.ground_texture is None:
-        args.ground_texture = make_config().camera.ground_texture
     settings = {k: getattr(args, k) for k in SETTINGS}
-    if not pin_settings(run, settings, 'pretrain-student'):
+    if not pin_settings(run, settings, 'pretrain-student', implied={'ground_texture': 0.0}):
         return 2
 
     config = make_config(width=args.width, camera=dataclasses.replace(

@@ -70,12 +70,8 @@ def ltf_config(**kw) -> StudentConfig:
     return StudentConfig(kind='ltf', waypoints=8, frames=1, **kw)
 
 
-VAVAM_GROUND_TEXTURE = 0.15   # the video student reads its speed off the ground's optical flow
-
-
 def vavam_config(**kw) -> StudentConfig:
     kw.setdefault('ego_motion', True)
-    kw.setdefault('camera', CameraSpec(ground_texture=VAVAM_GROUND_TEXTURE))
     return StudentConfig(kind='vavam', waypoints=6, frames=4, frame_stride=2, **kw)
 
 

@@ -4,7 +4,7 @@ Renders batches of logged ego states (random scenes and steps of every shipped W
 the front camera at 256x128 and at AlpaSim's 512x320, in the canonical look and randomised.
 Prints readable lines, then one JSON object as the last line (keys fps_256x128, fps_512x320,
 fps_256x128_randomised, fps_512x320_randomised, fps_256x128_textured, fps_512x320_textured
-(canonical look with CameraSpec.ground_texture = 0.15, the VaVAM-like student's camera),
+(canonical look with CameraSpec.ground_texture = 0.15, as in results/vavam-ground-texture),
 scenes, batch).
 """
 from __future__ import annotations
