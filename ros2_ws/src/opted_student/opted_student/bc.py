@@ -71,26 +71,26 @@ class Evaluator:
         self.cv_ade = ade(constant_velocity(self.obs.speed, self.times), self.target, self.times)
 
     @torch.inference_mode()
-    def __call__(self, model) -> float:
+    def _each_chunk(self, model, fn) -> np.ndarray:
+        """fn(model, observation chunk) over the samples in chunks of 128, in eval mode (the
+        model's mode is restored), concatenated."""
         was = model.training
         model.eval()
-        preds = [model(self.obs.take(slice(lo, lo + 128))).numpy()
-                 for lo in range(0, self.obs.batch, 128)]
+        out = [fn(model, self.obs.take(slice(lo, lo + 128))).numpy()
+               for lo in range(0, self.obs.batch, 128)]
         model.train(was)
-        return ade(np.concatenate(preds), self.target, self.times)
+        return np.concatenate(out)
 
-    @torch.inference_mode()
+    def __call__(self, model) -> float:
+        return ade(self._each_chunk(model, lambda m, obs: m(obs)), self.target, self.times)
+
     def speed_error(self, model) -> tuple[float, float]:
         """An ego-motion student's speed read off the video against the measured speed on the
         same samples: (mean absolute error in m/s, correlation)."""
         if not getattr(model.config, 'ego_motion', False):
             raise ValueError(f'speed_error: a {model.config.kind} student without ego_motion '
                              f'does not estimate its speed')
-        was = model.training
-        model.eval()
-        est = torch.cat([model.estimate_speed(model.encode(self.obs.take(
-            slice(lo, lo + 128)).frames)) for lo in range(0, self.obs.batch, 128)]).numpy()
-        model.train(was)
+        est = self._each_chunk(model, lambda m, obs: m.estimate_speed(m.encode(obs.frames)))
         speed = np.asarray(self.obs.speed, np.float64)
         return float(np.abs(est - speed).mean()), float(np.corrcoef(est, speed)[0, 1])
 

@@ -295,6 +295,8 @@ def _texture_ground(img, texture, cell_m, contrast, rot, cam, fx, fy, cx, cy, cp
             continue
         t = cam[4] / -up
         gain = contrast * math.exp(-t / fog_m)
+        if gain * 4.0 < 0.5 / 255.0:    # the texture's +-4 std change no level here
+            continue
         footprint = max(t / fx, t * t * cp / (cam[4] * fy))
         lod = min(max(math.log2(max(footprint / cell_m, 1e-9)), 0.0), levels - 1.0)
         k0 = min(int(lod), levels - 2)
@@ -305,8 +307,6 @@ def _texture_ground(img, texture, cell_m, contrast, rot, cam, fx, fy, cx, cy, cp
         y0 = (cam[3] + t * (rot[1, 1] * yn + rot[2, 1] - rot[0, 1] * cx / fx)) / cell_m
         du_x, du_y = scale * rot[0, 0] / fx, scale * rot[0, 1] / fx
         s0, s1 = 1.0 / (1 << k0), 1.0 / (2 << k0)
-        if gain * 4.0 < 0.5 / 255.0:    # the texture's +-4 std change no level here
-            continue
         for u in range(width):
             x, y = x0 + du_x * u, y0 + du_y * u
             value = _texel(texture, k0, x * s0, y * s0)
