@@ -31,8 +31,9 @@ SETTINGS = ('student', 'scenes', 'batch', 'lr', 'width', 'seed', 'randomize', 'g
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog='opted pretrain-student', description=__doc__.splitlines()[0])
-    p.add_argument('--student', choices=('ltf', 'vavam', 'action'), required=True,
-                   help='camera waypoint students ltf, vavam; the vectorized action student')
+    p.add_argument('--student', choices=('ltf', 'vavam', 'action', 'waypoint'), required=True,
+                   help='camera waypoint students ltf, vavam; the vectorized study\'s action '
+                        'and waypoint students')
     p.add_argument('--run-dir', type=Path, required=True, help='run folder (resumes if present)')
     p.add_argument('--scenes', default='gen:pretrain:1000', help='training scene set')
     p.add_argument('--eval-scenes', default='gen:pretrain:100:1000',
@@ -42,11 +43,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--steps', type=int, default=3000,
                    help='total optimiser steps of the run (camera students)')
     p.add_argument('--epochs', type=int, default=20,
-                   help='behaviour-cloning epochs over the logged states (action student)')
+                   help='behaviour-cloning epochs over the logged states (vectorized students)')
     p.add_argument('--batch', type=int, default=64)
     p.add_argument('--lr', type=float, default=5e-4, help='(action student: 1e-3 is usual)')
     p.add_argument('--width', type=int, default=32,
-                   help='channels of the first conv layer (action student: token width)')
+                   help='channels of the first conv layer (vectorized students: token width)')
     p.add_argument('--ground-texture', type=float, default=0.0,
                    help="the camera's world-anchored ground texture contrast "
                         '(CameraSpec.ground_texture; 0: flat ground, what the shipped students '
@@ -128,6 +129,9 @@ def main(argv=None) -> int:
     if args.student == 'action':
         from opted_student.action import pretrain_action_student
         return pretrain_action_student(args)
+    if args.student == 'waypoint':
+        from opted_student.vector_waypoint import pretrain_waypoint_student
+        return pretrain_waypoint_student(args)
     torch.set_num_threads(args.threads)
     run = args.run_dir
     make_config = ltf_config if args.student == 'ltf' else vavam_config

@@ -37,6 +37,21 @@ def constant_velocity(speed: np.ndarray, times: np.ndarray) -> np.ndarray:
     return out
 
 
+def logged_continuation(bank: SceneBank, sim: Simulator, scenes: np.ndarray, steps: np.ndarray,
+                        times: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The log's rear-axle positions `times` after each state's log step, in base_link of `pose`;
+    valid False beyond the log."""
+    dt = sim.config.dt
+    offs = np.rint(np.asarray(times) / dt).astype(np.int64)
+    last = bank.num_steps[scenes] - 1
+    tgt = steps[:, None] + offs[None]
+    valid = tgt <= last[:, None]
+    valid &= bank.agent_valid[bank.ego_agent[scenes][:, None], np.minimum(tgt, last[:, None])]
+    xy = np.stack([sim.log_ego_state(scenes, np.minimum(tgt[:, k], last))[:, :2]
+                   for k in range(len(offs))], axis=1)
+    return to_local(pose, xy), valid
+
+
 class LogSamples:
     """Every valid (scene, step) of a bank for one student configuration."""
 

@@ -14,7 +14,8 @@ import torch
 
 from opted_sim.bank import SceneBank
 from opted_sim.closed_loop import drive, evaluate
-from opted_sim.control.mpc import MPCConfig, PlanError, TrackingMPC
+from opted_sim.control.mpc import MPCConfig
+from opted_sim.control.plan_tracker import PlanTracker
 from opted_sim.render.interface import Renderer
 from opted_sim.simulator import Simulator
 from opted_student.models import measurements_to_tensors
@@ -35,17 +36,22 @@ class CameraStudentDriver:
         cfg = model.config
         self.times = np.asarray(cfg.times, np.float64)
         self.observer = StudentObserver(renderer, [cfg.camera], cfg.frames, cfg.frame_stride)
-        self.mpc_config = mpc_config
-        self.mpc: TrackingMPC | None = None
+        self.tracker = PlanTracker(mpc_config)
         self.rng = None if seed is None else np.random.default_rng(seed)
-        self._warm: list = []
-        self.fallbacks = 0
-        self.rejected = 0         # plans the controller refused (non-finite, too far, too fast)
         self.last: PlanStep | None = None
+
+    @property
+    def fallbacks(self) -> int:
+        return self.tracker.fallbacks
+
+    @property
+    def rejected(self) -> int:
+        """Plans the controller refused (non-finite, too far, too fast)."""
+        return self.tracker.rejected
 
     def reset(self, batch: int):
         self.observer.reset()
-        self._warm = [None] * batch
+        self.tracker.reset(batch)
 
     @torch.inference_mode()
     def plan(self, sim: Simulator) -> PlanStep:
@@ -62,27 +68,9 @@ class CameraStudentDriver:
 
     def control(self, sim: Simulator, plans: np.ndarray):
         """MPC commands that track (B, K, 2) plans (at the model's waypoint times) from the
-        simulator's current state: the student's own, or one that replaces it (RoaD-recovery)."""
-        if self.mpc is None:
-            self.mpc = TrackingMPC(self.mpc_config, sim.config.vehicle)
-        if len(self._warm) != sim.num_envs:
-            self._warm = [None] * sim.num_envs
-        st = sim.state
-        actions = np.zeros((sim.num_envs, 2))
-        for i in range(sim.num_envs):
-            # The plan is in base_link at the current state: there the ego sits at the origin.
-            local = np.array([0.0, 0.0, 0.0, st.ego[i, 3], st.ego[i, 4], st.ego[i, 5]])
-            try:
-                result = self.mpc.solve(self.times, plans[i], local, self._warm[i])
-            except PlanError:
-                # A plan the controller refuses gets the safe command: brake, keep the wheel.
-                self.rejected += 1
-                self._warm[i] = None
-                actions[i] = self.mpc.safe_command(st.ego[i, 5])
-                continue
-            self._warm[i] = result.next_warm_start
-            self.fallbacks += int(result.status != 0)
-            actions[i] = (result.accel, result.steer)
+        simulator's current state: the student's own, or one that replaces it (RoaD-recovery).
+        A plan the controller refuses gets the safe command: brake, keep the wheel."""
+        actions = self.tracker.commands(sim, self.times, plans)
         return actions, np.zeros_like(actions)
 
 

@@ -16,11 +16,10 @@ from opted_teacher.policy import ACTION_SCALE
 from opted_teacher.ppo import obs_to_torch
 
 
-def logged_dataset(sim: Simulator, stride: int = 3, rng: np.random.Generator | None = None):
-    """(obs dict of tensors, normalised expert actions (M, 2)) at logged states of every scene."""
+def logged_states(sim: Simulator, stride: int = 3):
+    """Yield (obs dict of tensors, scenes (M,), steps (M,)) for the logged ego states of every
+    scene at every `stride`-th step (those with a logged action after them), a sim batch at a time."""
     bank = sim.bank
-    obs_parts, act_parts = [], []
-    scale = np.asarray(ACTION_SCALE)
     for lo in range(0, bank.num_scenes, sim.num_envs):
         scenes = np.arange(lo, min(bank.num_scenes, lo + sim.num_envs))
         envs = np.arange(len(scenes))
@@ -31,9 +30,16 @@ def logged_dataset(sim: Simulator, stride: int = 3, rng: np.random.Generator | N
             sim.set_ego_state(envs, scenes, steps, sim.log_ego_state(scenes, steps))
             obs = obs_to_torch(sim.obs)
             rows = torch.from_numpy(np.nonzero(keep)[0])
-            obs_parts.append({k: v[rows].clone() for k, v in obs.items()})
-            act_parts.append(torch.from_numpy(sim.expert_actions[scenes[keep], steps[keep]]
-                                              / scale).float())
+            yield {k: v[rows].clone() for k, v in obs.items()}, scenes[keep], steps[keep]
+
+
+def logged_dataset(sim: Simulator, stride: int = 3, rng: np.random.Generator | None = None):
+    """(obs dict of tensors, normalised expert actions (M, 2)) at logged states of every scene."""
+    obs_parts, act_parts = [], []
+    scale = np.asarray(ACTION_SCALE)
+    for obs, scenes, steps in logged_states(sim, stride):
+        obs_parts.append(obs)
+        act_parts.append(torch.from_numpy(sim.expert_actions[scenes, steps] / scale).float())
     obs = {k: torch.cat([o[k] for o in obs_parts]) for k in obs_parts[0]}
     return obs, torch.cat(act_parts)
 

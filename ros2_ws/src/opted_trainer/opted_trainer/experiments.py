@@ -8,11 +8,20 @@ resume when the command is re-run.
   scenes (womd:test) through the renderer and the MPC; closed-loop metrics, ADE@3 s on the target
   (womd:test logs) and pretrain (held-out generated) domains, planning latency; mean and std over
   training seeds.
+- table3: the vectorized study in the render-free simulator: the teachers (attention + dense
+  reward, LSTM + sparse, LSTM + dense), the BC action student, + RLFT, and + OPTED with each
+  teacher; scene score (without the corridor condition, as the paper), km/infr. and the jerk
+  Wasserstein distances to the human logs.
+- sample-efficiency: scene score against closed-loop episodes for OPTED and RLFT.
+- teacher: the teacher's labels driven through Lambda + MPC against its native actions.
+- controller: the VaVAM-like student before and after OPTED, with and without the friction circle.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import re
 import subprocess
 import sys
 import time
@@ -156,6 +165,34 @@ def _score_action_policy(model, bank, sim_config) -> float:
     return float(evaluate(drive(bank, TorchTeacher(model.eval()), sim_config))['scene_score'])
 
 
+def _vector_opted_config(seed: int):
+    """The vectorized students' OPTED schedule: 32 episodes and 40 steps of 256 states per
+    iteration, AdamW 3e-4 over all parameters, one pass over the scenes."""
+    from opted_trainer.opted import OptedConfig
+    return OptedConfig(scenes_per_iteration=32, updates_per_iteration=40, batch=256, lr=3e-4,
+                       epochs=1, seed=seed)
+
+
+def _action_opted(student, teacher, bank, sim_config, seed: int):
+    """OPTED for the vectorized action student: the teacher labels the student's own states; all
+    parameters updated with the forward KL (the schedule of experiment sample-efficiency)."""
+    from opted_trainer.opted_action import ActionOptedTrainer
+    return ActionOptedTrainer(student, teacher, bank, _vector_opted_config(seed), sim_config)
+
+
+def _rlft(student, bank, sim_config, value_warmup: int, update_normalisation: bool, seed: int):
+    """RLFT: PPO continued from the BC action student with the teacher's configuration."""
+    from opted_sim.rewards import DenseRouteReward
+    from opted_sim.simulator import Simulator
+    from opted_teacher.ppo import PPOConfig, PPOTrainer
+    config = PPOConfig(num_envs=256, rollout_steps=32, lr=3e-4, epochs=1, minibatches=4,
+                       value_warmup_iterations=value_warmup,
+                       update_normalisation=update_normalisation, seed=seed)
+    ppo = PPOTrainer(Simulator(bank, 256, sim_config), DenseRouteReward(), config, student.config)
+    ppo.model.load_state_dict(student.state_dict())
+    return ppo
+
+
 def _first_reaching(curve: list[tuple[int, float]], bar: float):
     return next((ep for ep, sc in curve if sc >= bar), None)
 
@@ -183,14 +220,10 @@ def sample_efficiency(argv=None) -> int:
     p.add_argument('--out', default='sample_efficiency')
     args = p.parse_args(argv)
     from opted_sim.bank import BankConfig
-    from opted_sim.rewards import DenseRouteReward
     from opted_sim.scenes.sources import load_scene_set
-    from opted_sim.simulator import Simulator
     from opted_teacher.lambda_labeller import teacher_sim_config
     from opted_teacher.policy import load_teacher
-    from opted_teacher.ppo import PPOConfig, PPOTrainer, keep_freed_memory
-    from opted_trainer.opted import OptedConfig
-    from opted_trainer.opted_action import ActionOptedTrainer
+    from opted_teacher.ppo import keep_freed_memory
     torch.set_num_threads(1)
     keep_freed_memory()     # RLFT runs PPO updates (see ppo.keep_freed_memory)
     started = time.perf_counter()
@@ -205,9 +238,7 @@ def sample_efficiency(argv=None) -> int:
     print(f'teacher {teacher_score:.3f}, BC student {base_score:.3f} on {args.eval_scenes}')
     # OPTED: the teacher labels the student's own states; all parameters updated (forward KL)
     model, _ = load_teacher(args.student)
-    opted = ActionOptedTrainer(model, teacher, bank, OptedConfig(
-        scenes_per_iteration=32, updates_per_iteration=40, batch=256, lr=3e-4, epochs=1),
-        sim_config)
+    opted = _action_opted(model, teacher, bank, sim_config, seed=0)
     opted_curve = [(0, base_score)]
     for _ in range(args.opted_iterations):
         stats = opted.train_iteration()
@@ -217,12 +248,8 @@ def sample_efficiency(argv=None) -> int:
             print(f'OPTED {opted.episodes} episodes: score {opted_curve[-1][1]:.3f} '
                   f'(KL {stats["loss_last"]:.4f})')
     # RLFT: PPO continued from the same BC student with the teacher's configuration
-    ppo_config = PPOConfig(num_envs=256, rollout_steps=32, lr=3e-4, epochs=1, minibatches=4,
-                           value_warmup_iterations=args.rlft_value_warmup,
-                           update_normalisation=not args.rlft_fixed_normalisation)
-    ppo = PPOTrainer(Simulator(bank, 256, sim_config), DenseRouteReward(), ppo_config,
-                     student.config)
-    ppo.model.load_state_dict(student.state_dict())
+    ppo = _rlft(student, bank, sim_config, args.rlft_value_warmup,
+                not args.rlft_fixed_normalisation, seed=0)
     rlft_curve = [(0, base_score)]
     for _ in range(args.rlft_iterations):
         ppo.train_iteration()
@@ -365,7 +392,210 @@ def controller_experiment(argv=None) -> int:
     return 0
 
 
-EXPERIMENTS = {'table1': table1, 'sample-efficiency': sample_efficiency,
+TEACHERS = {'attention, dense (ours)': REPO / 'checkpoints' / 'teacher-attention' / 'teacher.pt',
+            'LSTM, sparse': REPO / 'checkpoints' / 'teacher-lstm-sparse' / 'teacher.pt',
+            'LSTM, dense': REPO / 'checkpoints' / 'teacher-lstm-dense' / 'teacher.pt'}
+WAYPOINT_STUDENT = REPO / 'checkpoints' / 'student-vector-waypoint' / 'student.pt'
+TABLE3_COLUMNS = tuple(c for c in metrics.TABLE_COLUMNS if c.key in (
+    'scene_score', 'km_per_infraction', 'collision_at_fault_rate', 'offroad_rate', 'progress',
+    'jerk_w1_lon_mps3', 'jerk_w1_lat_mps3'))
+
+
+def _slug(name: str) -> str:
+    return re.sub('[^a-z0-9]+', '-', name.lower()).strip('-')
+
+
+def _vector_metrics(model, bank, sim_config, metrics_config) -> dict:
+    """Closed-loop metrics of a vectorized policy on its mean actions (recurrent ones carry their
+    state through the episode, as they were trained)."""
+    from opted_sim.closed_loop import drive, evaluate
+    from opted_teacher.lambda_labeller import TorchTeacher
+    out = evaluate(drive(bank, TorchTeacher(model.eval()), sim_config), metrics_config)
+    return {k: float(v) for k, v in out.items() if isinstance(v, (int, float))}
+
+
+def table3(argv=None) -> int:
+    p = argparse.ArgumentParser(prog='opted experiment table3',
+                                description='Table III analogue (vectorized study): teachers, the '
+                                            'BC action student, + RLFT and + OPTED with each '
+                                            'teacher, in the render-free simulator')
+    p.add_argument('--teachers', default=','.join(f'{k}={v}' for k, v in TEACHERS.items()),
+                   help="comma-separated 'name=path' (teacher.pt files)")
+    p.add_argument('--student', default=str(REPO / 'checkpoints' / 'student-action' / 'student.pt'),
+                   help='the BC action student')
+    p.add_argument('--waypoint-student', default=str(WAYPOINT_STUDENT),
+                   help="the BC vectorized waypoint student ('' leaves its rows out); it is "
+                        'post-trained with the first teacher of --teachers, as in the paper')
+    p.add_argument('--waypoint-opted-iterations', type=int, default=40, help='32 episodes each')
+    p.add_argument('--scenes', default='gen:target:2000:1', help='fine-tuning scenes')
+    p.add_argument('--eval-scenes', default='gen:target:200:1000,womd:test',
+                   help='comma-separated held-out scene sets, one table each')
+    p.add_argument('--seeds', type=int, default=1, help='training seeds of each fine-tuned row')
+    p.add_argument('--opted-iterations', type=int, default=40, help='32 episodes each')
+    p.add_argument('--rlft-iterations', type=int, default=120,
+                   help='PPO iterations, 256 envs x 32 steps each')
+    p.add_argument('--rlft-value-warmup', type=int, default=10)
+    p.add_argument('--corridor-m', type=float, default=float('inf'),
+                   help='corridor condition of the scene score; inf drops it, as the paper\'s '
+                        'vectorized evaluation does')
+    p.add_argument('--out', default='table3', help='<results-dir>/<out>.md and .json')
+    p.add_argument('--results-dir', type=Path, default=REPO / 'results')
+    p.add_argument('--runs-dir', type=Path, default=None,
+                   help='where each row trains and keeps its result (default '
+                        'runs/experiments/<out>); a finished row is read back, not re-run')
+    args = p.parse_args(argv)
+    from opted_sim.bank import BankConfig
+    from opted_sim.scenes.sources import load_scene_set
+    from opted_teacher.lambda_labeller import teacher_sim_config
+    from opted_teacher.policy import load_teacher, save_teacher
+    from opted_teacher.ppo import keep_freed_memory
+    from opted_student.vector_waypoint import (load_waypoint_student, save_waypoint_student,
+                                               score_waypoint_student)
+    waypoint_path = Path(args.waypoint_student) if args.waypoint_student else None
+    if waypoint_path is not None and not waypoint_path.is_file():
+        print(f'opted experiment table3: --waypoint-student: no file {waypoint_path}',
+              file=sys.stderr)
+        return 2
+    teachers = {}
+    for item in filter(None, args.teachers.split(',')):
+        name, sep, path = item.partition('=')
+        if not sep or not name or not path:
+            print(f"opted experiment table3: --teachers item '{item}' is not 'name=path'",
+                  file=sys.stderr)
+            return 2
+        if not Path(path).is_file():
+            print(f"opted experiment table3: teacher '{name}': no file {path}", file=sys.stderr)
+            return 2
+        teachers[name] = Path(path)
+    if not teachers:
+        print('opted experiment table3: --teachers names no teacher', file=sys.stderr)
+        return 2
+    if min(args.seeds, args.opted_iterations, args.waypoint_opted_iterations) < 1 or \
+            args.rlft_iterations < 0:
+        print('opted experiment table3: --seeds, --opted-iterations and '
+              '--waypoint-opted-iterations must be >= 1, --rlft-iterations >= 0', file=sys.stderr)
+        return 2
+    torch.set_num_threads(1)
+    keep_freed_memory()
+    started = time.perf_counter()
+    metrics_config = metrics.MetricsConfig(corridor_m=args.corridor_m)
+    student_path = Path(args.student)
+    _, payload = load_teacher(student_path)
+    sim_config = teacher_sim_config(payload, max_agents=32, max_roads=64)
+    cells = BankConfig(cell_segments=max(sim_config.max_roads, 16))
+    eval_specs = [s for s in args.eval_scenes.split(',') if s]
+    eval_banks = {spec: pack_scenes(load_scene_set(spec), cells) for spec in eval_specs}
+    root = args.runs_dir or REPO / 'runs' / 'experiments' / args.out
+    training: list = []     # the fine-tuning bank, packed on first use
+
+    def training_bank():
+        if not training:
+            training.append(pack_scenes(load_scene_set(args.scenes, progress=True), cells))
+        return training[0]
+
+    def opted_with(teacher_path: Path, seed: int):
+        model = load_teacher(student_path)[0]
+        trainer = _action_opted(model, load_teacher(teacher_path)[0], training_bank(),
+                                sim_config, seed)
+        kl = [trainer.train_iteration()['loss_last'] for _ in range(args.opted_iterations)]
+        return model, {'episodes': trainer.episodes, 'kl_last': kl}
+
+    def rlft(seed: int):
+        ppo = _rlft(load_teacher(student_path)[0], training_bank(), sim_config,
+                    args.rlft_value_warmup, False, seed)
+        for _ in range(args.rlft_iterations):
+            ppo.train_iteration()
+        return ppo.model, {'episodes': len(ppo.finished_returns), 'env_steps': ppo.env_steps}
+
+    def waypoint_opted(teacher_path: Path, seed: int):
+        from opted_teacher.lambda_labeller import lambda_from_checkpoint
+        from opted_trainer.opted_waypoint import WaypointOptedTrainer
+        model = load_waypoint_student(waypoint_path)[0]
+        trainer = WaypointOptedTrainer(model, lambda_from_checkpoint(teacher_path, training_bank()),
+                                       training_bank(), _vector_opted_config(seed), sim_config)
+        loss = [trainer.train_iteration()['loss_last']
+                for _ in range(args.waypoint_opted_iterations)]
+        return model, {'episodes': trainer.episodes, 'l1_last': loss}
+
+    def extras(payload: dict) -> dict:
+        """What a fine-tuned student's checkpoint keeps of its BC checkpoint's record."""
+        return {k: v for k, v in payload.items()
+                if k not in ('format', 'config', 'state_dict')}
+
+    action = (load_teacher, save_teacher, _vector_metrics, extras(payload))
+    waypoint = (load_waypoint_student, save_waypoint_student, score_waypoint_student,
+                extras(load_waypoint_student(waypoint_path)[1]) if waypoint_path else {})
+    # (row label, kind, [(run folder, a checkpoint to evaluate or a training to run first)])
+    plan = [(f'Teacher: {name}', action, [(_slug(f'teacher-{name}'), path)])
+            for name, path in teachers.items()]
+    plan.append(('Action student (BC)', action, [('action-student', student_path)]))
+    seeds = range(args.seeds)
+    if args.rlft_iterations:
+        plan.append(('Action student + RLFT', action, [(f'rlft-s{s}', lambda s=s: rlft(s)) for s in seeds]))
+    for name, path in teachers.items():
+        plan.append((f'Action student + OPTED ({name})', action, [
+            (_slug(f'opted-{name}') + f'-s{s}', lambda s=s, t=path: opted_with(t, s))
+            for s in seeds]))
+    if waypoint_path is not None:
+        plan.append(('Waypoint student (BC)', waypoint, [('waypoint-student', waypoint_path)]))
+        name, path = next(iter(teachers.items()))
+        plan.append((f'Waypoint student + OPTED ({name})', waypoint, [
+            (_slug(f'waypoint-opted-{name}') + f'-s{s}', lambda s=s, t=path: waypoint_opted(t, s))
+            for s in seeds]))
+    raw: dict[str, list[dict]] = {}
+    for label, (load, save, score, extra), runs in plan:
+        raw[label] = []
+        for folder, source in runs:
+            run = root / folder
+            done = run / 'result.json'
+            if done.exists():       # finished rows are read back, not re-run
+                raw[label].append(json.loads(done.read_text()))
+                continue
+            if isinstance(source, Path):
+                model = load(source)[0]
+            elif (run / 'student.pt').exists():     # trained, but stopped before its evaluation
+                model = load(run / 'student.pt')[0]
+            else:
+                model, record = source()
+                save(run / 'student.pt', model, {**extra, 'fine_tuning': record})
+            result = {spec: score(model.eval(), b, sim_config, metrics_config)
+                      for spec, b in eval_banks.items()}
+            run.mkdir(parents=True, exist_ok=True)
+            metrics.write_json(done, result)
+            raw[label].append(result)
+            print(f'{label} [{folder}]: ' + ', '.join(
+                f"{spec} {r['scene_score']:.3f}" for spec, r in result.items()), flush=True)
+    wall = time.perf_counter() - started
+    command = 'scripts/opted experiment table3 ' + ' '.join(argv if argv is not None
+                                                              else sys.argv[2:])
+    parts = [f'# Table III analogue: vectorized policies in the render-free simulator\n\n'
+             f'Command: `{command.strip()}`  \nCommit: {_commit()}  \nWall time of this '
+             f'invocation: {wall:.0f} s (2 CPU cores; finished rows are reused from '
+             f'{root})  \nFine-tuning scenes: {args.scenes}; OPTED '
+             f'{args.opted_iterations} iterations of 32 episodes, RLFT {args.rlft_iterations} PPO '
+             f'iterations of 256 x 32 steps; {args.seeds} training seed(s) per fine-tuned row '
+             f'(mean ± std where more than one). Scene score '
+             + ('without the corridor condition, as the paper\'s vectorized study.'
+                if math.isinf(args.corridor_m) else f'with a {args.corridor_m} m corridor.')
+             + ' W_lon / W_lat: Wasserstein-1 distance between the absolute longitudinal / '
+             'lateral jerk of the policy and of the human logs of the same scenes.\n']
+    for spec in eval_specs:
+        rows = {}
+        for label, per_seed in raw.items():
+            runs = [r[spec] for r in per_seed]
+            rows[label] = ({k: {'mean': v} for k, v in runs[0].items()} if len(runs) == 1
+                           else metrics.aggregate_over_seeds(runs))
+        parts.append(f'\n## Held-out {spec}\n\n' + metrics.markdown_table(rows, TABLE3_COLUMNS))
+    text = ''.join(parts)
+    args.results_dir.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(args.results_dir / f'{args.out}.md', text)
+    metrics.write_json(args.results_dir / f'{args.out}.json',
+                       {'command': command, 'commit': _commit(), 'wall_s': wall, 'rows': raw})
+    print(text)
+    return 0
+
+
+EXPERIMENTS = {'table1': table1, 'table3': table3, 'sample-efficiency': sample_efficiency,
                'teacher': teacher_experiment, 'controller': controller_experiment}
 
 

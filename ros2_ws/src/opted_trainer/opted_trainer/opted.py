@@ -30,7 +30,7 @@ from opted_sim.atomic import write_atomic
 from opted_sim.bank import SceneBank
 from opted_sim.metrics import MetricsConfig
 from opted_sim.simulator import SimConfig, Simulator
-from opted_student.data import to_local
+from opted_student.data import logged_continuation, to_local
 from opted_student.driver import CameraStudentDriver
 
 
@@ -156,21 +156,6 @@ def fill_invalid(target: np.ndarray, valid: np.ndarray) -> np.ndarray:
         bad = ~valid[:, k]
         out[bad, k] = out[bad, k - 1]
     return out
-
-
-def logged_continuation(bank: SceneBank, sim: Simulator, scenes: np.ndarray, steps: np.ndarray,
-                        times: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The log's rear-axle positions `times` after each state's log step, in base_link of `pose`;
-    valid False beyond the log."""
-    dt = sim.config.dt
-    offs = np.rint(np.asarray(times) / dt).astype(np.int64)
-    last = bank.num_steps[scenes] - 1
-    tgt = steps[:, None] + offs[None]
-    valid = tgt <= last[:, None]
-    valid &= bank.agent_valid[bank.ego_agent[scenes][:, None], np.minimum(tgt, last[:, None])]
-    xy = np.stack([sim.log_ego_state(scenes, np.minimum(tgt[:, k], last))[:, :2]
-                   for k in range(len(offs))], axis=1)
-    return to_local(pose, xy), valid
 
 
 def logged_targets(config: OptedConfig, bank: SceneBank, sim: Simulator, scenes: np.ndarray,

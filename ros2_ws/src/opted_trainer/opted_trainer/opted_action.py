@@ -33,22 +33,60 @@ def _policy(model, obs: dict):
     return mean, log_std.expand_as(mean)
 
 
-class ActionOptedTrainer:
-    def __init__(self, student, teacher, bank: SceneBank, config: OptedConfig,
-                 sim_config: SimConfig):
-        self.student, self.teacher = student, teacher.eval()
+class VectorOptedLoop:
+    """What the vectorized students' OPTED loops share: the episode schedule, the FIFO buffer,
+    AdamW over all parameters, and the iteration (collect 32 episodes, then update). A subclass
+    gives `collect(rows) -> (rollouts, stats)` and `loss(batch) -> scalar`."""
+
+    def __init__(self, student, bank: SceneBank, config: OptedConfig, sim_config: SimConfig,
+                 fields: tuple[str, ...]):
+        self.student = student
         self.bank, self.config, self.sim_config = bank, config, sim_config
         self.optimiser = torch.optim.AdamW(student.parameters(), lr=config.lr, weight_decay=1e-4)
-        self.buffer = RolloutBuffer(config.buffer_rollouts, FIELDS)
+        self.buffer = RolloutBuffer(config.buffer_rollouts, fields)
         self.rng = np.random.default_rng(config.seed)
         self.iteration, self.episodes = 0, 0
         order = np.random.default_rng(config.seed).permutation
         self.schedule = np.concatenate([order(bank.num_scenes) for _ in range(config.epochs)])
-        self.sim = None
 
     @property
     def total_iterations(self) -> int:
         return -(-len(self.schedule) // self.config.scenes_per_iteration)
+
+    def update(self) -> list[float]:
+        self.student.train()
+        losses = []
+        for _ in range(self.config.updates_per_iteration):
+            loss = self.loss(self.buffer.sample(self.config.batch, self.rng))
+            self.optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.student.parameters(), 1.0)
+            self.optimiser.step()
+            losses.append(loss.item())
+        self.student.eval()
+        return losses
+
+    def train_iteration(self) -> dict:
+        k = self.config.scenes_per_iteration
+        rows = self.schedule[(self.iteration * k) % len(self.schedule):][:k]
+        rollouts, stats = self.collect(rows)
+        for r in rollouts:
+            self.buffer.add(r)
+        t0 = time.perf_counter()
+        losses = self.update()
+        stats['update_s'] = time.perf_counter() - t0
+        self.iteration += 1
+        self.episodes += len(rows)
+        return {'iteration': self.iteration, 'episodes': self.episodes, **stats,
+                'loss_first': losses[0], 'loss_last': losses[-1]}
+
+
+class ActionOptedTrainer(VectorOptedLoop):
+    def __init__(self, student, teacher, bank: SceneBank, config: OptedConfig,
+                 sim_config: SimConfig):
+        super().__init__(student, bank, config, sim_config, FIELDS)
+        self.teacher = teacher.eval()
+        self.sim = None
 
     @torch.no_grad()
     def collect(self, rows: np.ndarray) -> tuple[list[dict], dict]:
@@ -78,32 +116,8 @@ class ActionOptedTrainer:
         return rollouts, {'states': sum(len(p) for p in parts), 'collect_s': total - label_s,
                           'label_s': label_s}
 
-    def update(self) -> list[float]:
-        self.student.train()
-        losses = []
-        for _ in range(self.config.updates_per_iteration):
-            b = self.buffer.sample(self.config.batch, self.rng)
-            obs = {k: b['obs.' + k] for k in OBS_KEYS}
-            mean_s, log_std_s = _policy(self.student, obs)
-            loss = forward_kl(b['teacher_mean'], b['teacher_log_std'], mean_s, log_std_s).mean()
-            self.optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(self.student.parameters(), 1.0)
-            self.optimiser.step()
-            losses.append(loss.item())
-        self.student.eval()
-        return losses
-
-    def train_iteration(self) -> dict:
-        k = self.config.scenes_per_iteration
-        rows = self.schedule[(self.iteration * k) % len(self.schedule):][:k]
-        rollouts, stats = self.collect(rows)
-        for r in rollouts:
-            self.buffer.add(r)
-        t0 = time.perf_counter()
-        losses = self.update()
-        stats['update_s'] = time.perf_counter() - t0
-        self.iteration += 1
-        self.episodes += len(rows)
-        return {'iteration': self.iteration, 'episodes': self.episodes, **stats,
-                'loss_first': losses[0], 'loss_last': losses[-1]}
+    def loss(self, batch: dict) -> torch.Tensor:
+        """Eq. (2), the forward KL from the teacher's action distribution, on buffer rows."""
+        mean_s, log_std_s = _policy(self.student, {k: batch['obs.' + k] for k in OBS_KEYS})
+        return forward_kl(batch['teacher_mean'], batch['teacher_log_std'], mean_s,
+                          log_std_s).mean()
