@@ -1,4 +1,4 @@
-"""`scripts/opted bench ppo` and `scripts/opted bench label` (last line: one JSON object)."""
+"""`scripts/opted bench ppo`, `bench label` and `bench teacher` (last line: one JSON object)."""
 from __future__ import annotations
 
 import argparse
@@ -19,6 +19,8 @@ from opted_teacher.policy import TeacherConfig, build_teacher, load_teacher
 from opted_teacher.ppo import PPOConfig, PPOTrainer, keep_freed_memory
 
 SHIPPED_TEACHER = repo_root() / 'checkpoints' / 'teacher-attention' / 'teacher.pt'
+BASELINE_TEACHERS = (repo_root() / 'checkpoints' / 'teacher-lstm-sparse' / 'teacher.pt',
+                     repo_root() / 'checkpoints' / 'teacher-lstm-dense' / 'teacher.pt')
 
 
 def _parser(prog: str) -> argparse.ArgumentParser:
@@ -49,17 +51,19 @@ def ppo(argv=None) -> int:
     p = _parser('opted bench ppo')
     p.add_argument('--num-envs', type=int, default=256)
     p.add_argument('--iterations', type=int, default=3)
+    p.add_argument('--kind', choices=('attention', 'puffer'), default='attention',
+                   help="the teacher network; 'puffer': the PufferDrive LSTM baseline")
     args = p.parse_args(argv)
     keep_freed_memory()
     sim = _simulator(args, args.num_envs)
     trainer = PPOTrainer(sim, DenseRouteReward(), PPOConfig(num_envs=args.num_envs),
-                         TeacherConfig(width=args.width))
+                         TeacherConfig(kind=args.kind, width=args.width))
     trainer.train_iteration()                                  # compile and warm up
     start, steps = time.perf_counter(), trainer.env_steps
     for _ in range(args.iterations):
         trainer.train_iteration()
     rate = (trainer.env_steps - steps) / (time.perf_counter() - start)
-    print(f'PPO (attention teacher, width {args.width}, {sim.config.max_agents} agents / '
+    print(f'PPO ({args.kind} teacher, width {args.width}, {sim.config.max_agents} agents / '
           f'{sim.config.max_roads} roads, {args.num_envs} envs, {args.threads} threads): '
           f'{rate:,.0f} env steps/s end to end')
     print(json.dumps({'ppo_env_steps_per_s': round(rate)}))
@@ -104,4 +108,54 @@ def label(argv=None) -> int:
     print(json.dumps({'labels_per_s_k40': round(rate), 'teacher': args.teacher,
                       'max_agents': sim.config.max_agents, 'max_roads': sim.config.max_roads,
                       'batch': args.batch, 'workers': workers, 'threads': args.threads}))
+    return 0
+
+
+def teacher(argv=None) -> int:
+    """Parameter count and the time of one forward pass over a batch of observations for each
+    teacher checkpoint: the module itself, and the path Lambda and evaluation use (TorchTeacher:
+    the folded inference for an attention teacher, the module for a recurrent one)."""
+    p = _parser('opted bench teacher')
+    p.add_argument('--checkpoints', default=','.join(str(x) for x in (SHIPPED_TEACHER,
+                                                                       *BASELINE_TEACHERS)),
+                   help='comma-separated teacher.pt files (missing ones are skipped)')
+    p.add_argument('--batch', type=int, default=512)
+    p.add_argument('--repeats', type=int, default=20)
+    args = p.parse_args(argv)
+    from opted_teacher.ppo import obs_to_torch
+    from pathlib import Path
+    out = {}
+    for path in [Path(x) for x in args.checkpoints.split(',') if x]:
+        if not path.is_file():
+            print(f'{path}: not found, skipped')
+            continue
+        model, payload = load_teacher(path)
+        model.eval()
+        sim = _simulator(args, args.batch, teacher_sim_config(payload))
+        sim.reset(np.random.default_rng(0).integers(0, sim.bank.num_scenes, args.batch))
+        obs = obs_to_torch(sim.obs)
+        actor = TorchTeacher(model)
+        actor.reset(args.batch)
+
+        def module():
+            model(obs, model.initial_state(args.batch))
+
+        timings = {}
+        with torch.inference_mode():
+            for name, fn in (('forward_ms', module), ('act_ms', lambda: actor.act(sim))):
+                fn()
+                runs = []
+                for _ in range(args.repeats):
+                    t0 = time.perf_counter()
+                    fn()
+                    runs.append(1e3 * (time.perf_counter() - t0))
+                timings[name] = float(np.median(runs))
+        params = sum(t.numel() for t in model.parameters())
+        c = model.config
+        print(f'{path}: {c.kind}, {params:,} parameters; batch {args.batch} '
+              f'({sim.config.max_agents} agents / {sim.config.max_roads} roads), {args.threads} '
+              f"threads: forward {timings['forward_ms']:.1f} ms, TorchTeacher.act "
+              f"{timings['act_ms']:.1f} ms (median of {args.repeats})")
+        out[str(path)] = {'kind': c.kind, 'parameters': params, 'batch': args.batch, **timings}
+    print(json.dumps(out))
     return 0

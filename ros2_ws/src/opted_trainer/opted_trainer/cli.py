@@ -49,6 +49,8 @@ BENCHES: dict[str, tuple[str, str]] = {
     'mpc': ('opted_sim.control.bench_mpc:main', 'MPC solve time per step, per solver'),
     'ppo': ('opted_teacher.bench:ppo', 'end-to-end PPO environment steps/s'),
     'label': ('opted_teacher.bench:label', 'Lambda labels/s at K = 40'),
+    'teacher': ('opted_teacher.bench:teacher',
+                'teacher parameters and forward time per batch of 512, per checkpoint'),
     'iteration': ('opted_trainer.bench:iteration',
                   'one OPTED iteration (32 scenes): collect, label, update seconds'),
     'graph': ('opted_trainer.bench_graph:main',

@@ -392,9 +392,9 @@ def controller_experiment(argv=None) -> int:
     return 0
 
 
-TEACHERS = {'attention, dense (ours)': REPO / 'checkpoints' / 'teacher-attention' / 'teacher.pt',
-            'LSTM, sparse': REPO / 'checkpoints' / 'teacher-lstm-sparse' / 'teacher.pt',
-            'LSTM, dense': REPO / 'checkpoints' / 'teacher-lstm-dense' / 'teacher.pt'}
+TEACHERS = {'attention + dense (ours)': REPO / 'checkpoints' / 'teacher-attention' / 'teacher.pt',
+            'LSTM + sparse': REPO / 'checkpoints' / 'teacher-lstm-sparse' / 'teacher.pt',
+            'LSTM + dense': REPO / 'checkpoints' / 'teacher-lstm-dense' / 'teacher.pt'}
 WAYPOINT_STUDENT = REPO / 'checkpoints' / 'student-vector-waypoint' / 'student.pt'
 TABLE3_COLUMNS = tuple(c for c in metrics.TABLE_COLUMNS if c.key in (
     'scene_score', 'km_per_infraction', 'collision_at_fault_rate', 'offroad_rate', 'progress',
@@ -420,7 +420,7 @@ def table3(argv=None) -> int:
                                             'BC action student, + RLFT and + OPTED with each '
                                             'teacher, in the render-free simulator')
     p.add_argument('--teachers', default=','.join(f'{k}={v}' for k, v in TEACHERS.items()),
-                   help="comma-separated 'name=path' (teacher.pt files)")
+                   help="comma-separated 'name=path' (teacher.pt files; names without commas)")
     p.add_argument('--student', default=str(REPO / 'checkpoints' / 'student-action' / 'student.pt'),
                    help='the BC action student')
     p.add_argument('--waypoint-student', default=str(WAYPOINT_STUDENT),
