@@ -368,3 +368,17 @@ def test_plan_following_teacher_tracks_the_log_through_the_mpc():
     # Accelerating at 2 m/s^2: AlpaSim's cost (tracking only from 1 s, acceleration penalised)
     # front-loads the acceleration and, re-planned every step, runs ahead of the plan.
     assert err[1, 30] < 2.0 and err[1, -1] > err[1, 30]
+
+
+def test_a_resumed_run_drops_the_log_rows_after_its_checkpoint(tmp_path):
+    from opted_teacher.ppo import truncate_log, write_log_row
+    log = tmp_path / 'log.csv'
+    for i in range(1, 6):       # a run killed after logging iteration 5, checkpointed at 3
+        write_log_row(log, {'approx_kl': 0.01 * i, 'iteration': i, 'env_steps': 100 * i})
+    assert truncate_log(log, 3) == 2
+    text = log.read_text().splitlines()
+    assert text[0] == 'approx_kl,iteration,env_steps'
+    assert [line.split(',')[1] for line in text[1:]] == ['1', '2', '3']
+    write_log_row(log, {'approx_kl': 0.04, 'iteration': 4, 'env_steps': 400})   # resumed
+    assert [line.split(',')[1] for line in log.read_text().splitlines()[1:]] == ['1', '2', '3', '4']
+    assert truncate_log(log, 10) == 0 and truncate_log(tmp_path / 'none.csv', 1) == 0

@@ -21,7 +21,8 @@ from opted_sim.run_folder import pin_settings, save_figure
 from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig, Simulator
 from opted_teacher.policy import TeacherConfig, load_teacher, save_teacher
-from opted_teacher.ppo import PPOConfig, PPOTrainer, keep_freed_memory, write_log_row
+from opted_teacher.ppo import (PPOConfig, PPOTrainer, keep_freed_memory, truncate_log,
+                               write_log_row)
 
 SETTINGS = ('scenes', 'kind', 'reward', 'num_envs', 'rollout_steps', 'max_agents', 'max_roads',
             'width', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed', 'init_from',
@@ -96,7 +97,9 @@ def main(argv=None) -> int:
     checkpoint = run / 'checkpoint.pt'
     if checkpoint.exists():
         trainer.restore(checkpoint)
-        print(f'resumed {run} at iteration {trainer.iteration} ({trainer.env_steps:,} env steps)')
+        dropped = truncate_log(run / 'log.csv', trainer.iteration)
+        print(f'resumed {run} at iteration {trainer.iteration} ({trainer.env_steps:,} env steps)'
+              + (f'; {dropped} log rows after that checkpoint dropped' if dropped else ''))
     elif args.init_from:
         model, _ = load_teacher(args.init_from)
         if dataclasses.asdict(model.config) != dataclasses.asdict(trainer.model.config):
