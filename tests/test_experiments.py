@@ -48,7 +48,7 @@ def _args(tmp_path, paths, **over):
     return [x for kv in args.items() for x in kv]
 
 
-def test_table3_builds_every_row_and_resumes(tmp_path, checkpoints):
+def test_table3_builds_every_row_and_resumes(tmp_path, checkpoints, capsys):
     from opted_sim.bank import BankConfig, pack_scenes
     from opted_sim.metrics import MetricsConfig
     from opted_sim.scenes.sources import load_scene_set
@@ -101,6 +101,11 @@ def test_table3_builds_every_row_and_resumes(tmp_path, checkpoints):
         assert table3(_args(tmp_path, checkpoints)) == 0
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     assert json.loads((tmp_path / 'results' / 'table3.json').read_text())['rows'] == rows
+
+    # a row made with other settings is refused by name, not silently reused
+    with torch_threads(1):
+        assert table3(_args(tmp_path, checkpoints, **{'--opted-iterations': '3'})) == 2
+    assert 'opted_iterations=2, not 3' in capsys.readouterr().err
 
 
 def test_table3_refuses_a_bad_teacher_list_by_name(tmp_path, checkpoints, capsys):

@@ -448,6 +448,7 @@ def table3(argv=None) -> int:
     from opted_sim.scenes.sources import load_scene_set
     from opted_teacher.lambda_labeller import teacher_sim_config
     from opted_teacher.policy import load_teacher, save_teacher
+    from opted_sim.run_folder import pin_settings
     from opted_teacher.ppo import keep_freed_memory
     from opted_student.vector_waypoint import (load_waypoint_student, save_waypoint_student,
                                                score_waypoint_student)
@@ -525,46 +526,65 @@ def table3(argv=None) -> int:
     action = (load_teacher, save_teacher, _vector_metrics, extras(payload))
     waypoint = (load_waypoint_student, save_waypoint_student, score_waypoint_student,
                 extras(load_waypoint_student(waypoint_path)[1]) if waypoint_path else {})
-    # (row label, kind, [(run folder, a checkpoint to evaluate or a training to run first)])
-    plan = [(f'Teacher: {name}', action, [(_slug(f'teacher-{name}'), path)])
+    def where(path: Path) -> str:
+        return str(Path(path).resolve())
+
+    common = {'corridor_m': args.corridor_m}
+    trained = {**common, 'scenes': args.scenes}
+    # (row label, kind, [(run folder, the settings its result depends on, a checkpoint to
+    # evaluate or a training that makes one)])
+    plan = [(f'Teacher: {name}', action,
+             [(_slug(f'teacher-{name}'), {**common, 'checkpoint': where(path)}, path)])
             for name, path in teachers.items()]
-    plan.append(('Action student (BC)', action, [('action-student', student_path)]))
+    plan.append(('Action student (BC)', action,
+                 [('action-student', {**common, 'checkpoint': where(student_path)}, student_path)]))
     seeds = range(args.seeds)
     if args.rlft_iterations:
-        plan.append(('Action student + RLFT', action, [(f'rlft-s{s}', lambda s=s: rlft(s)) for s in seeds]))
+        plan.append(('Action student + RLFT', action, [
+            (f'rlft-s{s}', {**trained, 'student': where(student_path), 'seed': s,
+                            'rlft_iterations': args.rlft_iterations,
+                            'rlft_value_warmup': args.rlft_value_warmup}, lambda s=s: rlft(s))
+            for s in seeds]))
     for name, path in teachers.items():
         plan.append((f'Action student + OPTED ({name})', action, [
-            (_slug(f'opted-{name}') + f'-s{s}', lambda s=s, t=path: opted_with(t, s))
-            for s in seeds]))
+            (_slug(f'opted-{name}') + f'-s{s}',
+             {**trained, 'student': where(student_path), 'teacher': where(path), 'seed': s,
+              'opted_iterations': args.opted_iterations},
+             lambda s=s, t=path: opted_with(t, s)) for s in seeds]))
     if waypoint_path is not None:
-        plan.append(('Waypoint student (BC)', waypoint, [('waypoint-student', waypoint_path)]))
+        plan.append(('Waypoint student (BC)', waypoint, [
+            ('waypoint-student', {**common, 'checkpoint': where(waypoint_path)}, waypoint_path)]))
         name, path = next(iter(teachers.items()))
         plan.append((f'Waypoint student + OPTED ({name})', waypoint, [
-            (_slug(f'waypoint-opted-{name}') + f'-s{s}', lambda s=s, t=path: waypoint_opted(t, s))
-            for s in seeds]))
+            (_slug(f'waypoint-opted-{name}') + f'-s{s}',
+             {**trained, 'student': where(waypoint_path), 'teacher': where(path), 'seed': s,
+              'opted_iterations': args.waypoint_opted_iterations},
+             lambda s=s, t=path: waypoint_opted(t, s)) for s in seeds]))
     raw: dict[str, list[dict]] = {}
     for label, (load, save, score, extra), runs in plan:
         raw[label] = []
-        for folder, source in runs:
+        for folder, settings, source in runs:
             run = root / folder
+            if not pin_settings(run, settings, 'opted experiment table3'):
+                return 2            # a row made with other settings: it would be reused wrongly
             done = run / 'result.json'
-            if done.exists():       # finished rows are read back, not re-run
-                raw[label].append(json.loads(done.read_text()))
-                continue
-            if isinstance(source, Path):
-                model = load(source)[0]
-            elif (run / 'student.pt').exists():     # trained, but stopped before its evaluation
-                model = load(run / 'student.pt')[0]
-            else:
-                model, record = source()
-                save(run / 'student.pt', model, {**extra, 'fine_tuning': record})
-            result = {spec: score(model.eval(), b, sim_config, metrics_config)
-                      for spec, b in eval_banks.items()}
-            run.mkdir(parents=True, exist_ok=True)
-            metrics.write_json(done, result)
-            raw[label].append(result)
-            print(f'{label} [{folder}]: ' + ', '.join(
-                f"{spec} {r['scene_score']:.3f}" for spec, r in result.items()), flush=True)
+            result = json.loads(done.read_text()) if done.exists() else {}
+            missing = [spec for spec in eval_specs if spec not in result]
+            if missing:             # finished rows are read back, not re-run
+                if isinstance(source, Path):
+                    model = load(source)[0]
+                elif (run / 'student.pt').exists():    # trained before (or stopped before scoring)
+                    model = load(run / 'student.pt')[0]
+                else:
+                    model, record = source()
+                    save(run / 'student.pt', model, {**extra, 'fine_tuning': record})
+                for spec in missing:
+                    result[spec] = score(model.eval(), eval_banks[spec], sim_config,
+                                         metrics_config)
+                metrics.write_json(done, result)
+                print(f'{label} [{folder}]: ' + ', '.join(
+                    f"{spec} {result[spec]['scene_score']:.3f}" for spec in missing), flush=True)
+            raw[label].append({spec: result[spec] for spec in eval_specs})
     wall = time.perf_counter() - started
     command = 'scripts/opted experiment table3 ' + ' '.join(argv if argv is not None
                                                               else sys.argv[2:])
