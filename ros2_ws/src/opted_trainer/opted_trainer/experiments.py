@@ -22,6 +22,7 @@ import argparse
 import json
 import math
 import re
+import shlex
 import subprocess
 import sys
 import time
@@ -561,6 +562,7 @@ def table3(argv=None) -> int:
               'opted_iterations': args.waypoint_opted_iterations},
              lambda s=s, t=path: waypoint_opted(t, s)) for s in seeds]))
     raw: dict[str, list[dict]] = {}
+    made_by: dict[str, list] = {}       # per row folder: the commits that trained and scored it
     for label, (load, save, score, extra), runs in plan:
         raw[label] = []
         for folder, settings, source in runs:
@@ -571,6 +573,7 @@ def table3(argv=None) -> int:
             result = json.loads(done.read_text()) if done.exists() else {}
             missing = [spec for spec in eval_specs if spec not in result]
             if missing:             # finished rows are read back, not re-run
+                row_started = time.perf_counter()
                 if isinstance(source, Path):
                     model = load(source)[0]
                 elif (run / 'student.pt').exists():    # trained before (or stopped before scoring)
@@ -582,16 +585,24 @@ def table3(argv=None) -> int:
                     result[spec] = score(model.eval(), eval_banks[spec], sim_config,
                                          metrics_config)
                 metrics.write_json(done, result)
+                made = json.loads((run / 'made.json').read_text()) if (run / 'made.json').exists() \
+                    else []
+                made.append({'commit': _commit(), 'specs': missing,
+                             'wall_s': time.perf_counter() - row_started})
+                write_text_atomic(run / 'made.json', json.dumps(made, indent=1))
                 print(f'{label} [{folder}]: ' + ', '.join(
                     f"{spec} {result[spec]['scene_score']:.3f}" for spec in missing), flush=True)
             raw[label].append({spec: result[spec] for spec in eval_specs})
+            if (run / 'made.json').exists():
+                made_by[folder] = json.loads((run / 'made.json').read_text())
     wall = time.perf_counter() - started
-    command = 'scripts/opted experiment table3 ' + ' '.join(argv if argv is not None
-                                                              else sys.argv[2:])
+    command = 'scripts/opted experiment table3 ' + shlex.join(argv if argv is not None
+                                                                else sys.argv[2:])
     parts = [f'# Table III analogue: vectorized policies in the render-free simulator\n\n'
              f'Command: `{command.strip()}`  \nCommit: {_commit()}  \nWall time of this '
              f'invocation: {wall:.0f} s (2 CPU cores; finished rows are reused from '
-             f'{root})  \nFine-tuning scenes: {args.scenes}; OPTED '
+             f'{root}; the commit and wall time of each row: {args.out}.json, rows_made_by)  '
+             f'\nFine-tuning scenes: {args.scenes}; OPTED '
              f'{args.opted_iterations} iterations of 32 episodes, RLFT {args.rlft_iterations} PPO '
              f'iterations of 256 x 32 steps; {args.seeds} training seed(s) per fine-tuned row '
              f'(mean ± std where more than one). Scene score '
@@ -610,7 +621,8 @@ def table3(argv=None) -> int:
     args.results_dir.mkdir(parents=True, exist_ok=True)
     write_text_atomic(args.results_dir / f'{args.out}.md', text)
     metrics.write_json(args.results_dir / f'{args.out}.json',
-                       {'command': command, 'commit': _commit(), 'wall_s': wall, 'rows': raw})
+                       {'command': command, 'commit': _commit(), 'wall_s': wall, 'rows': raw,
+                        'rows_made_by': made_by})
     print(text)
     return 0
 
