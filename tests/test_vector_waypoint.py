@@ -71,7 +71,7 @@ def test_checkpoint_round_trip_and_bad_file(tmp_path):
     for k, v in model.state_dict().items():
         assert torch.equal(v, loaded.state_dict()[k]), k
     torch.save({'format': 'something-else'}, tmp_path / 'other.pt')
-    with pytest.raises(ValueError, match="other.pt: not a vectorized waypoint student"):
+    with pytest.raises(ValueError, match="other.pt: not an OPTED vectorized waypoint student checkpoint"):
         load_waypoint_student(tmp_path / 'other.pt')
 
 

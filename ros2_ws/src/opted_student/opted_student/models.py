@@ -323,20 +323,13 @@ def _config_from_dict(d: dict) -> StudentConfig:
 
 def save_student(path, model: _Student, extra: dict | None = None):
     """Self-contained checkpoint (config + tensors), written atomically."""
-    from opted_sim.atomic import write_atomic
-    payload = {'format': FORMAT, 'config': dataclasses.asdict(model.config),
-               'state_dict': model.state_dict(), **(extra or {})}
-    write_atomic(path, lambda stream: torch.save(payload, stream))
+    from opted_sim.checkpoint import save_checkpoint
+    save_checkpoint(path, FORMAT, model, extra)
 
 
 def load_student(path) -> tuple[_Student, dict]:
-    import pickle
-    try:
-        payload = torch.load(path, map_location='cpu', weights_only=True)
-    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as exc:
-        raise ValueError(f'{path}: not a readable student checkpoint: {exc}') from exc
-    if not isinstance(payload, dict) or payload.get('format') != FORMAT:
-        raise ValueError(f"{path}: not an OPTED student checkpoint (field 'format')")
+    from opted_sim.checkpoint import load_payload
+    payload = load_payload(path, FORMAT, 'student')
     model = build_student(_config_from_dict(payload['config']))
     model.load_state_dict(payload['state_dict'])
     model.eval()

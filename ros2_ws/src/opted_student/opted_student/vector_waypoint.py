@@ -14,7 +14,6 @@ Checkpoints are self-contained (`torch.load(weights_only=True)`), format 'opted-
 """
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -23,6 +22,7 @@ import torch
 from torch import nn
 
 from opted_sim.bank import BankConfig, SceneBank, pack_scenes
+from opted_sim.checkpoint import load_payload, save_checkpoint
 from opted_sim.closed_loop import drive, evaluate
 from opted_sim.control.mpc import MPCConfig
 from opted_sim.control.plan_tracker import PlanTracker
@@ -90,22 +90,12 @@ class VectorWaypointStudent(nn.Module):
 
 
 def save_waypoint_student(path, model: VectorWaypointStudent, extra: dict | None = None):
-    from opted_sim.atomic import write_atomic
-    payload = {'format': FORMAT, 'config': dataclasses.asdict(model.config),
-               'state_dict': model.state_dict(),
-               'sim_config': {'max_agents': MAX_AGENTS, 'max_roads': MAX_ROADS}, **(extra or {})}
-    write_atomic(path, lambda stream: torch.save(payload, stream))
+    save_checkpoint(path, FORMAT, model, {
+        'sim_config': {'max_agents': MAX_AGENTS, 'max_roads': MAX_ROADS}, **(extra or {})})
 
 
 def load_waypoint_student(path) -> tuple[VectorWaypointStudent, dict]:
-    import pickle
-    try:
-        payload = torch.load(path, map_location='cpu', weights_only=True)
-    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as exc:
-        raise ValueError(f'{path}: not a readable checkpoint: {exc}') from exc
-    if not isinstance(payload, dict) or payload.get('format') != FORMAT:
-        raise ValueError(f"{path}: not a vectorized waypoint student (field 'format' is not "
-                         f"'{FORMAT}')")
+    payload = load_payload(path, FORMAT, 'vectorized waypoint student')
     model = VectorWaypointStudent(VectorWaypointConfig(**payload['config']))
     model.load_state_dict(payload['state_dict'])
     return model.eval(), payload

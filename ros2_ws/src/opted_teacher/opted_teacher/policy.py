@@ -16,7 +16,6 @@ agent_mask (B, M), roads (B, R, 7), road_type (B, R), road_mask (B, R).
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -273,20 +272,13 @@ def to_physical(actions: torch.Tensor) -> torch.Tensor:
 
 def save_teacher(path, model: nn.Module, extra: dict | None = None):
     """Self-contained checkpoint (config + tensors), written atomically."""
-    from opted_sim.atomic import write_atomic
-    payload = {'format': 'opted-teacher-1', 'config': dataclasses.asdict(model.config),
-               'state_dict': model.state_dict(), **(extra or {})}
-    write_atomic(path, lambda stream: torch.save(payload, stream))
+    from opted_sim.checkpoint import save_checkpoint
+    save_checkpoint(path, 'opted-teacher-1', model, extra)
 
 
 def load_teacher(path) -> tuple[nn.Module, dict]:
-    import pickle
-    try:
-        payload = torch.load(path, map_location='cpu', weights_only=True)
-    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as exc:
-        raise ValueError(f'{path}: not a readable teacher checkpoint: {exc}') from exc
-    if not isinstance(payload, dict) or payload.get('format') != 'opted-teacher-1':
-        raise ValueError(f"{path}: not an OPTED teacher checkpoint (field 'format')")
+    from opted_sim.checkpoint import load_payload
+    payload = load_payload(path, 'opted-teacher-1', 'teacher')
     model = build_teacher(TeacherConfig(**payload['config']))
     model.load_state_dict(payload['state_dict'])
     model.eval()
