@@ -14,31 +14,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from opted_sim.paths import repo_root
+from opted_sim.timing import median_ms
 from opted_student.models import measurements_to_tensors
 
 DEFAULTS = {'ltf': 'checkpoints/student-ltf/student.pt',
             'vavam': 'checkpoints/student-vavam/student.pt'}
-
-
-def _median_ms(fn, runs: int, warmup: int) -> tuple[float, float]:
-    """(median, 90th percentile) ms of `runs` calls after `warmup` untimed ones."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(times), float(np.percentile(times, 90))
 
 
 def planning_latency_ms(model, obs, runs: int, warmup: int) -> tuple[float, float]:
@@ -46,7 +33,7 @@ def planning_latency_ms(model, obs, runs: int, warmup: int) -> tuple[float, floa
     def step():
         with torch.inference_mode():
             model.plan(model.encode(obs.frames), *measurements_to_tensors(obs))
-    return _median_ms(step, runs, warmup)
+    return median_ms(step, runs, warmup)
 
 
 def _student(kind: str, path: Path | None):
@@ -129,7 +116,7 @@ def main(argv=None) -> int:
         if size not in renders:
             pose = sim.log_ego_state(scene_index, np.array([t]))
             out = np.empty((1, 1, camera.height_px, camera.width_px, 3), np.uint8)
-            renders[size] = _median_ms(
+            renders[size] = median_ms(
                 lambda: renderer.render(bank, scene_index, np.array([t]), pose, [camera],
                                         out=out), args.runs, args.warmup)
 

@@ -28,7 +28,9 @@ from opted_sim.control.mpc import MPCConfig
 from opted_sim.control.plan_tracker import PlanTracker
 from opted_sim.kernels import SPEED_SCALE
 from opted_sim.simulator import SimConfig, Simulator
+from opted_student.data import ade, constant_velocity, logged_continuation
 from opted_student.models import weighted_l1
+from opted_teacher.bc_init import fit_minibatches, logged_states
 from opted_teacher.policy import AttentionTeacher, TeacherConfig
 from opted_teacher.ppo import obs_to_torch
 
@@ -141,8 +143,6 @@ def score_waypoint_student(model, bank: SceneBank, sim_config: SimConfig,
 def logged_waypoint_dataset(sim: Simulator, times: np.ndarray, stride: int = 2):
     """(obs dict of tensors, targets (M, K, 2)) at the logged states whose logged future reaches
     the last waypoint: the human's rear-axle positions `times` later, in base_link at the state."""
-    from opted_teacher.bc_init import logged_states
-    from opted_student.data import logged_continuation
     obs_parts, target_parts = [], []
     for obs, scenes, steps in logged_states(sim, stride):
         target, valid = logged_continuation(sim.bank, sim, scenes, steps, times,
@@ -154,31 +154,18 @@ def logged_waypoint_dataset(sim: Simulator, times: np.ndarray, stride: int = 2):
     return obs, torch.cat(target_parts)
 
 
+def _waypoint_l1(model, obs: dict, targets: torch.Tensor) -> torch.Tensor:
+    return weighted_l1(model(obs), targets)
+
+
 def behaviour_clone(model: VectorWaypointStudent, obs: dict, targets: torch.Tensor, epochs: int,
                     batch: int = 512, lr: float = 1e-3, seed: int = 0) -> list[float]:
     """L1 over waypoints (Eq. 3 with uniform weights), m; returns the loss per epoch."""
-    generator = torch.Generator().manual_seed(seed)
-    model.update_normalisation(obs)
-    optimiser = torch.optim.Adam(model.parameters(), lr=lr)
-    model.train()
-    losses = []
-    for _ in range(epochs):
-        order = torch.randperm(len(targets), generator=generator)
-        total = 0.0
-        for start in range(0, len(order), batch):
-            idx = order[start:start + batch]
-            loss = weighted_l1(model({k: v[idx] for k, v in obs.items()}), targets[idx])
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            optimiser.step()
-            total += loss.item() * len(idx)
-        losses.append(total / len(targets))
-    return losses
+    return fit_minibatches(model, obs, targets, _waypoint_l1, epochs, batch, lr, seed)
 
 
 def open_loop_ade(model: VectorWaypointStudent, obs: dict, targets: torch.Tensor,
                   horizon_s: float = 3.0) -> float:
-    from opted_student.data import ade
     with torch.no_grad():
         pred = torch.cat([model({k: v[i:i + 2048] for k, v in obs.items()})
                           for i in range(0, len(targets), 2048)])
@@ -209,10 +196,8 @@ def pretrain_waypoint_student(args) -> int:
         results[name] = score_waypoint_student(model, eval_bank, sim_config)
         eobs, etargets = logged_waypoint_dataset(Simulator(eval_bank, 256, sim_config), times)
         results[name]['ade_3s_m'] = open_loop_ade(model, eobs, etargets)
-        cv = torch.zeros_like(etargets)
-        cv[..., 0] = observed_speed(eobs)[:, None] * torch.tensor(times, dtype=torch.float32)
-        from opted_student.data import ade
-        results[name]['ade_3s_constant_velocity_m'] = ade(cv.numpy(), etargets.numpy(), times)
+        results[name]['ade_3s_constant_velocity_m'] = ade(
+            constant_velocity(observed_speed(eobs).numpy(), times), etargets.numpy(), times)
         r = results[name]
         print(f"{name} ({spec}): score {r['scene_score']:.3f}, km/infr "
               f"{r['km_per_infraction']:.2f}, ADE@3 s {r['ade_3s_m']:.2f} m (constant velocity "

@@ -44,24 +44,35 @@ def logged_dataset(sim: Simulator, stride: int = 3, rng: np.random.Generator | N
     return obs, torch.cat(act_parts)
 
 
-def behaviour_clone(model: torch.nn.Module, obs: dict, actions: torch.Tensor, epochs: int,
-                    batch: int = 512, lr: float = 1e-3, seed: int = 0) -> list[float]:
-    """Fit the policy mean (MSE in normalised action units); returns the loss per epoch."""
+def fit_minibatches(model: torch.nn.Module, obs: dict, targets: torch.Tensor, loss_fn,
+                    epochs: int, batch: int = 512, lr: float = 1e-3, seed: int = 0) -> list[float]:
+    """Behaviour cloning's loop: the model's input normalisation from `obs`, then Adam over
+    shuffled minibatches; loss_fn(model, obs batch, target batch) -> scalar. Returns the mean
+    loss per epoch."""
     generator = torch.Generator().manual_seed(seed)
     model.update_normalisation(obs)
     optimiser = torch.optim.Adam(model.parameters(), lr=lr)
     losses = []
     for _ in range(epochs):
-        order = torch.randperm(len(actions), generator=generator)
+        order = torch.randperm(len(targets), generator=generator)
         total = 0.0
         for start in range(0, len(order), batch):
             idx = order[start:start + batch]
-            state = model.initial_state(len(idx))
-            mean = model({k: v[idx] for k, v in obs.items()}, state)[0]
-            loss = ((mean - actions[idx]) ** 2).mean()
-            optimiser.zero_grad()
+            loss = loss_fn(model, {k: v[idx] for k, v in obs.items()}, targets[idx])
+            optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
             total += loss.item() * len(idx)
-        losses.append(total / len(actions))
+        losses.append(total / len(targets))
     return losses
+
+
+def _action_mse(model, obs: dict, actions: torch.Tensor) -> torch.Tensor:
+    mean = model(obs, model.initial_state(len(actions)))[0]
+    return ((mean - actions) ** 2).mean()
+
+
+def behaviour_clone(model: torch.nn.Module, obs: dict, actions: torch.Tensor, epochs: int,
+                    batch: int = 512, lr: float = 1e-3, seed: int = 0) -> list[float]:
+    """Fit the policy mean (MSE in normalised action units); returns the loss per epoch."""
+    return fit_minibatches(model, obs, actions, _action_mse, epochs, batch, lr, seed)

@@ -14,6 +14,7 @@ from opted_sim.paths import repo_root
 from opted_sim.rewards import DenseRouteReward
 from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig, Simulator
+from opted_sim.timing import median_ms
 from opted_teacher.lambda_labeller import Lambda, TorchTeacher, teacher_sim_config
 from opted_teacher.policy import TeacherConfig, build_teacher, load_teacher
 from opted_teacher.ppo import PPOConfig, PPOTrainer, keep_freed_memory
@@ -140,16 +141,9 @@ def teacher(argv=None) -> int:
         def module():
             model(obs, model.initial_state(args.batch))
 
-        timings = {}
         with torch.inference_mode():
-            for name, fn in (('forward_ms', module), ('act_ms', lambda: actor.act(sim))):
-                fn()
-                runs = []
-                for _ in range(args.repeats):
-                    t0 = time.perf_counter()
-                    fn()
-                    runs.append(1e3 * (time.perf_counter() - t0))
-                timings[name] = float(np.median(runs))
+            timings = {name: median_ms(fn, args.repeats, warmup=1)[0]
+                       for name, fn in (('forward_ms', module), ('act_ms', lambda: actor.act(sim)))}
         params = sum(t.numel() for t in model.parameters())
         c = model.config
         print(f'{path}: {c.kind}, {params:,} parameters; batch {args.batch} '

@@ -30,7 +30,7 @@ from opted_sim.atomic import write_atomic
 from opted_sim.bank import SceneBank
 from opted_sim.metrics import MetricsConfig
 from opted_sim.simulator import SimConfig, Simulator
-from opted_student.data import logged_continuation, to_local
+from opted_student.data import logged_continuation
 from opted_student.driver import CameraStudentDriver
 
 

@@ -53,6 +53,17 @@ class VectorOptedLoop:
     def total_iterations(self) -> int:
         return -(-len(self.schedule) // self.config.scenes_per_iteration)
 
+    def episodes_of(self, parts: list[list[dict]], started: float, label_s: float
+                    ) -> tuple[list[dict], dict]:
+        """collect's result: one rollout per episode (its states' fields stacked, empty episodes
+        left out) and the collection stats; `started`: perf_counter at the collection's start,
+        `label_s`: the seconds of it spent labelling."""
+        fields = self.buffer.FIELDS
+        rollouts = [{f: torch.stack([q[f] for q in p]) for f in fields} for p in parts if p]
+        total = time.perf_counter() - started
+        return rollouts, {'states': sum(len(p) for p in parts), 'collect_s': total - label_s,
+                          'label_s': label_s}
+
     def update(self) -> list[float]:
         self.student.train()
         losses = []
@@ -111,10 +122,7 @@ class ActionOptedTrainer(VectorOptedLoop):
                 parts[i].append({**{'obs.' + k: obs[k][i].clone() for k in OBS_KEYS},
                                  'teacher_mean': mean_t[i], 'teacher_log_std': log_std_t[i]})
             sim.step((mean_s * scale).double().numpy())
-        rollouts = [{f: torch.stack([q[f] for q in p]) for f in FIELDS} for p in parts if p]
-        total = time.perf_counter() - started
-        return rollouts, {'states': sum(len(p) for p in parts), 'collect_s': total - label_s,
-                          'label_s': label_s}
+        return self.episodes_of(parts, started, label_s)
 
     def loss(self, batch: dict) -> torch.Tensor:
         """Eq. (2), the forward KL from the teacher's action distribution, on buffer rows."""

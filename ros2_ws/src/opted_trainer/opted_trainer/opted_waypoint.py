@@ -61,10 +61,7 @@ class WaypointOptedTrainer(VectorOptedLoop):
                                      'target': torch.tensor(target[j], dtype=torch.float32),
                                      'valid': torch.tensor(labels.valid[j])})
             sim.step(self.driver.tracker.commands(sim, times, plans))
-        rollouts = [{f: torch.stack([q[f] for q in p]) for f in FIELDS} for p in parts if p]
-        total = time.perf_counter() - started
-        return rollouts, {'states': sum(len(p) for p in parts), 'collect_s': total - label_s,
-                          'label_s': label_s}
+        return self.episodes_of(parts, started, label_s)
 
     def loss(self, batch: dict) -> torch.Tensor:
         """Eq. (3) on a batch of buffer rows."""
