@@ -161,9 +161,7 @@ def table1(argv=None) -> int:
 
 
 def _score_action_policy(model, bank, sim_config) -> float:
-    from opted_sim.closed_loop import drive, evaluate
-    from opted_teacher.lambda_labeller import TorchTeacher
-    return float(evaluate(drive(bank, TorchTeacher(model.eval()), sim_config))['scene_score'])
+    return _vector_metrics(model, bank, sim_config, metrics.MetricsConfig())['scene_score']
 
 
 def _vector_opted_config(seed: int):
