@@ -49,7 +49,28 @@ def test_dense_and_sparse_rewards_on_hand_cases():
     dense, sparse = DenseRouteReward(), SparseGoalReward()
     assert dense(m)[0] == np.float32(-0.5) and sparse(m)[0] == np.float32(-0.5)
     m.collision[0], m.rc_delta[0], m.goal_reached[0] = 2, 0.1, True   # rear collision, progress
+    m.goal_first[0] = True
     assert dense(m)[0] == np.float32(0.1 + 0.01)                      # rear not penalised
     assert sparse(m)[0] == np.float32(1.0 - 0.5)
+    m.goal_first[0] = False                   # still at the goal a step later: sparse pays no more
+    assert dense(m)[0] == np.float32(0.1 + 0.01) and sparse(m)[0] == np.float32(-0.5)
     m.lane_heading_error[0] = 1.0                                     # outside the lane gate
     assert dense(m)[0] == np.float32(0.01)
+
+
+def test_sparse_reward_pays_the_goal_once_per_episode():
+    # The free road, driven at the logged pace, sits within the goal radius for a few steps at the
+    # end of its 9 s log: the dense reward pays 0.01 on each, the sparse one pays 1.0 exactly once.
+    env = DrivingVectorEnv(pack_scenes([scene_with([])]), 2, reward_fn=SparseGoalReward(), seed=0)
+    env.reset(options={'scenes': [0, 0]})
+    total, at_goal, first = np.zeros(2), np.zeros(2), np.zeros(2)
+    for _ in range(90):
+        _, reward, _, truncated, info = env.step(np.zeros((2, 2), np.float32))
+        total += reward
+        at_goal += info['goal_reached']
+        first += info['goal_first']
+        if truncated.any():
+            break
+    assert truncated.all() and at_goal[0] >= 2
+    assert first.tolist() == [1, 1]
+    np.testing.assert_allclose(total, [1.0, 1.0], atol=1e-6)

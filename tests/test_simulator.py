@@ -119,6 +119,12 @@ def test_goal_is_the_end_of_a_short_log_and_resampled_on_long_ones():
         long_sim.step(np.zeros((1, 2)))
     # Keeping the log's pace reaches each goal as it comes due, and the next one is 4 s later.
     assert long_sim.state.goal_step[0] == 80
+    # A new goal has not been reached yet; staying at the last one of a log reports it first once.
+    assert not long_sim.state.goal_hit[0]
+    place(short, 88.0, 0.0, speed=0.0, step=0)
+    assert short.measurements.goal_first[0] and short.state.goal_hit[0]
+    short.step(np.zeros((1, 2)))
+    assert short.measurements.goal_reached[0] and not short.measurements.goal_first[0]
 
 
 def test_observation_is_egocentric_and_masked():

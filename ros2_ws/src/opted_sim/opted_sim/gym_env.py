@@ -68,7 +68,8 @@ class DrivingVectorEnv(gym.vector.VectorEnv):
         rewards = self.reward_fn(measurements)
         infos = {'collision': measurements.collision.copy(), 'offroad': measurements.offroad.copy(),
                  'progress': measurements.progress.copy(),
-                 'goal_reached': measurements.goal_reached.copy()}
+                 'goal_reached': measurements.goal_reached.copy(),
+                 'goal_first': measurements.goal_first.copy()}
         done = np.nonzero(terminated | truncated)[0]
         if len(done):
             infos['final_obs'] = self._obs()

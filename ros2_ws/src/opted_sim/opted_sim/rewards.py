@@ -2,7 +2,8 @@
 
 - `DenseRouteReward`: the paper's Eq. (1): lane-gated route-completion increment, a small recurring
   bonus for reaching the route goal, per-step collision and off-road penalties (non-terminating).
-- `SparseGoalReward`: PufferDrive's reward: goal bonus, per-step collision and off-road penalties.
+- `SparseGoalReward`: PufferDrive's reward: goal bonus paid once per goal (the first step at it),
+  per-step collision and off-road penalties.
 """
 from __future__ import annotations
 
@@ -43,14 +44,15 @@ class DenseRouteReward:
 
 @dataclass(frozen=True)
 class SparseGoalReward:
-    """PufferDrive: +w_goal when the goal is reached, per-step collision/off-road penalties."""
+    """PufferDrive: +w_goal once when a goal is reached (Measurements.goal_first; waiting at the
+    goal earns nothing more), per-step collision/off-road penalties."""
 
-    w_goal: float = field(default=1.0, metadata={'doc': 'on reaching the goal'})
+    w_goal: float = field(default=1.0, metadata={'doc': 'once, on first reaching each goal'})
     w_collision: float = field(default=0.5, metadata={'doc': 'per step in collision'})
     w_offroad: float = field(default=0.2, metadata={'doc': 'per step off-road'})
     penalize_rear: bool = field(default=True, metadata={'doc': 'PufferDrive penalises every collision'})
 
     def __call__(self, m) -> np.ndarray:
-        return (self.w_goal * m.goal_reached
+        return (self.w_goal * m.goal_first
                 - self.w_collision * _collided(m.collision, self.penalize_rear)
                 - self.w_offroad * m.offroad).astype(np.float32)

@@ -68,6 +68,7 @@ class SimState:
     route_k: np.ndarray    # (N,) int64, route segment of the last projection
     rc: np.ndarray         # (N,) float64, running max route completion in [0, 1]
     goal_step: np.ndarray  # (N,) int64, log step whose ego position is the route goal
+    goal_hit: np.ndarray   # (N,) bool, the current route goal has been reached (sparse reward pays once)
 
     def copy(self) -> 'SimState':
         return SimState(**{f.name: getattr(self, f.name).copy() for f in dataclasses.fields(self)})
@@ -88,14 +89,15 @@ class Measurements:
     rc_delta: np.ndarray      # (N,) float64, increase of the running-max route completion
     lane_distance: np.ndarray  # (N,) float64, m, to the nearest lane centreline
     lane_heading_error: np.ndarray  # (N,) float64, rad, absolute
-    goal_reached: np.ndarray  # (N,) bool
+    goal_reached: np.ndarray  # (N,) bool, ego centre within the goal radius of the route goal
+    goal_first: np.ndarray    # (N,) bool, goal_reached for the first time for this goal
     ego_centre: np.ndarray    # (N, 3) float64, box centre x, y and yaw
 
     @staticmethod
     def empty(n: int) -> 'Measurements':
         return Measurements(np.zeros(n, np.int8), np.zeros(n, bool), np.zeros(n), np.zeros(n),
                             np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, bool),
-                            np.zeros((n, 3)))
+                            np.zeros(n, bool), np.zeros((n, 3)))
 
 
 @dataclass(eq=False)
@@ -139,7 +141,7 @@ class Simulator:
             scene=np.zeros(num_envs, np.int64), t=np.zeros(num_envs, np.int64),
             start=np.zeros(num_envs, np.int64), ego=np.zeros((num_envs, STATE_DIM)),
             route_k=np.zeros(num_envs, np.int64), rc=np.zeros(num_envs),
-            goal_step=np.zeros(num_envs, np.int64))
+            goal_step=np.zeros(num_envs, np.int64), goal_hit=np.zeros(num_envs, bool))
         self.measurements = Measurements.empty(num_envs)
         self.obs = Observation.empty(num_envs, config.max_agents, config.max_roads)
         self.resample_steps = max(1, int(round(config.goal_resample_s / config.dt)))
@@ -212,6 +214,7 @@ class Simulator:
         if reset_episode:
             st.start[envs] = steps
             st.goal_step[envs] = self._initial_goal(scenes, steps)
+            st.goal_hit[envs] = False
         _refresh_kernel(envs, True, reset_episode, *self._args())
 
     def refresh(self) -> None:
@@ -266,9 +269,9 @@ class Simulator:
                 b.grid_shape, b.grid_map_offset, b.grid_map, b.cell_segments, b.cell_m,
                 self.expert_actions, self.long_scene, b.cell_distance, b.seg_dir, b.seg_feat,
                 b.agent_frame,
-                st.scene, st.t, st.start, st.ego, st.route_k, st.rc, st.goal_step,
+                st.scene, st.t, st.start, st.ego, st.route_k, st.rc, st.goal_step, st.goal_hit,
                 m.collision, m.offroad, m.route_distance, m.progress, m.rc_delta, m.lane_distance,
-                m.lane_heading_error, m.goal_reached, m.ego_centre,
+                m.lane_heading_error, m.goal_reached, m.goal_first, m.ego_centre,
                 o.ego, o.agents, o.agent_mask, o.roads, o.road_type, o.road_mask,
                 c.dt, v.wheelbase, v.min_accel, v.max_accel, v.max_steer, v.max_speed,
                 v.rear_axle_offset, c.ego_shrink, c.agent_box_scale, c.collision_radius_m,
@@ -283,9 +286,10 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scr
                      seg_type, seg_light, light_states, grid_origin, grid_shape, grid_map_offset,
                      grid_map, cell_segments, cell_m, expert_actions, long_scene, cell_distance,
                      seg_dir, seg_feat, agent_frame,
-                     scene, tt, start, ego, route_k, rc, goal_step,
+                     scene, tt, start, ego, route_k, rc, goal_step, goal_hit,
                      m_collision, m_offroad, m_route_distance, m_progress, m_rc_delta,
-                     m_lane_distance, m_lane_heading_error, m_goal_reached, m_ego_centre,
+                     m_lane_distance, m_lane_heading_error, m_goal_reached, m_goal_first,
+                     m_ego_centre,
                      o_ego, o_agents, o_agent_mask, o_roads, o_road_type, o_road_mask,
                      dt, wheelbase, min_a, max_a, max_steer, max_v, rear_offset, ego_shrink,
                      agent_scale, collision_radius, lane_half_width, route_max_distance,
@@ -332,8 +336,13 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scr
     gx, gy = agent_xy[j_ego, g, 0], agent_xy[j_ego, g, 1]
     reached = (gx - cx) ** 2 + (gy - cy) ** 2 <= goal_radius * goal_radius
     m_goal_reached[i] = reached
+    m_goal_first[i] = reached and not goal_hit[i]
+    goal_hit[i] = goal_hit[i] or reached
     if long_scene[sc] and (reached or ((t - start[i]) > 0 and (t - start[i]) % resample_steps == 0)):
-        goal_step[i] = min(last, t + resample_steps)
+        new_goal = min(last, t + resample_steps)
+        if new_goal != goal_step[i]:
+            goal_hit[i] = False
+        goal_step[i] = new_goal
         g = goal_step[i]
         gx, gy = agent_xy[j_ego, g, 0], agent_xy[j_ego, g, 1]
 
@@ -366,9 +375,9 @@ def _step_kernel(actions, polys, segs, segd, scratch_d, scratch_j, *args):
      route_xy, route_s, route_len, seg_offset, seg_a, seg_b, seg_type, seg_light, light_states,
      grid_origin, grid_shape, grid_map_offset, grid_map, cell_segments, cell_m, expert_actions,
      long_scene, cell_distance, seg_dir, seg_feat, agent_frame,
-     scene, tt, start, ego, route_k, rc, goal_step,
+     scene, tt, start, ego, route_k, rc, goal_step, goal_hit,
      m_collision, m_offroad, m_route_distance, m_progress, m_rc_delta, m_lane_distance,
-     m_lane_heading_error, m_goal_reached, m_ego_centre,
+     m_lane_heading_error, m_goal_reached, m_goal_first, m_ego_centre,
      o_ego, o_agents, o_agent_mask, o_roads, o_road_type, o_road_mask,
      dt, wheelbase, min_a, max_a, max_steer, max_v, rear_offset, ego_shrink, agent_scale,
      collision_radius, lane_half_width, route_max_distance, goal_radius, resample_steps,
