@@ -317,3 +317,26 @@ def test_jerk_smoothing_suppresses_position_noise_but_keeps_cubic_motion():
     np.testing.assert_allclose(lon[ok], 2.0, atol=1e-6)
     with pytest.raises(ValueError, match='jerk_smoothing_steps'):
         MetricsConfig(jerk_smoothing_steps=4)
+
+
+def test_scene_rows_name_the_failure_and_compare_speeds_with_the_log(tmp_path):
+    from opted_sim.metrics import scene_rows, write_scene_csv
+    slow = episode(np.arange(51.0) * 0.5)            # half the log's 1 m/step pace, no failure
+    hit = episode(np.arange(51.0), collision={20: CollisionKind.FRONT}, offroad=[30])
+    batches = [slow, hit]
+    rows = [scene_rows(b, evaluate_scenes(b), [name])[0] for b, name in zip(batches, 'ab')]
+    # 25 m in 5 s (5 m/s) against the log's 50 m in the same window (10 m/s)
+    assert rows[0]['outcome'] == 'slow' and rows[0]['cut_step'] == 50
+    assert rows[0]['mean_speed_mps'] == pytest.approx(5.0) and \
+        rows[0]['log_mean_speed_mps'] == pytest.approx(10.0)
+    assert rows[0]['score'] == pytest.approx(0.25 / 0.8)
+    # the window ends at the collision (step 20): collision, not the later off-road
+    assert rows[1]['outcome'] == 'collision' and rows[1]['cut_step'] == 20 and rows[1]['score'] == 0
+    assert rows[1]['mean_speed_mps'] == pytest.approx(10.0)
+    done = scene_rows(episode(np.arange(91.0)), evaluate_scenes(episode(np.arange(91.0))), ['c'])
+    assert done[0]['outcome'] == 'ok'
+    with pytest.raises(ValueError, match='2 scene ids for 1 episodes'):
+        scene_rows(slow, evaluate_scenes(slow), ['a', 'b'])
+    write_scene_csv(tmp_path / 's.csv', rows)
+    lines = (tmp_path / 's.csv').read_text().splitlines()
+    assert lines[0].startswith('scene,score,outcome') and lines[1].startswith('a,0.3125,slow,50')

@@ -133,6 +133,69 @@ def test_update_gradients_do_not_depend_on_the_chunk_split():
         assert split_stats[-1][key] == pytest.approx(whole_stats[-1][key], rel=1e-4, abs=1e-7)
 
 
+def _observed_steps(envs: int, steps: int):
+    """obs_to_torch of `steps` consecutive observations of `envs` envs, stacked (envs, steps)."""
+    bank = pack_scenes([_accelerating_scene(), scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])
+    sim = Simulator(bank, envs, SimConfig(max_agents=4, max_roads=8))
+    sim.reset(np.arange(envs) % 2)
+    seen = []
+    for _ in range(steps):
+        seen.append(obs_to_torch(sim.obs))
+        sim.step(np.tile([1.0, 0.05], (envs, 1)))
+    return {k: torch.stack([o[k] for o in seen], 1) for k in seen[0]}
+
+
+def test_lstm_unroll_equals_stepping_and_back_propagates_until_a_reset():
+    torch.manual_seed(0)
+    model = build_teacher(TeacherConfig(kind='puffer', width=16, hidden=8))
+    obs = _observed_steps(3, 5)
+    state = tuple(torch.randn(3, 8) for _ in range(2))
+    resets = torch.zeros(3, 5, dtype=torch.bool)
+    resets[1, 2] = True                           # sequence 1: an episode ended after step 1
+    mean, _, value, last = model.unroll(obs, state, resets)
+    h = state
+    for j in range(5):
+        keep = (~resets[:, j]).float()[:, None]
+        m_j, _, v_j, h = model({k: v[:, j] for k, v in obs.items()},
+                               tuple(s * keep for s in h))
+        torch.testing.assert_close(mean[:, j], m_j)
+        torch.testing.assert_close(value[:, j], v_j)
+    torch.testing.assert_close(last[0], h[0])
+    # The last value depends on the first step's inputs through the LSTM state, except across
+    # a reset; the state a sequence starts from gets a gradient the same way.
+    ego = obs['ego'].clone().requires_grad_(True)
+    start = tuple(s.clone().requires_grad_(True) for s in state)
+    _, _, value, _ = model.unroll({**obs, 'ego': ego}, start, resets)
+    value[:, -1].sum().backward()
+    first = ego.grad[:, 0].abs().sum(-1)
+    assert first[0] > 0 and first[2] > 0 and first[1] == 0
+    assert start[0].grad[1].abs().sum() == 0 and start[0].grad[0].abs().sum() > 0
+
+
+def test_sequence_bptt_ppo_trains_and_checks_its_length():
+    torch.set_num_threads(1)
+    bank = pack_scenes([_accelerating_scene(), scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])
+    teacher = TeacherConfig(kind='puffer', width=16, hidden=8)
+
+    def trainer(**kw):
+        return PPOTrainer(Simulator(bank, 4, SimConfig(max_agents=4, max_roads=8)),
+                          DenseRouteReward(), PPOConfig(num_envs=4, rollout_steps=16,
+                                                        minibatches=2, seed=3, **kw), teacher)
+    one = trainer()                   # (each trainer seeds torch's global generator)
+    one_stats = [one.train_iteration() for _ in range(2)]
+    seq = trainer(bptt_steps=8)
+    start = {k: v.clone() for k, v in seq.model.state_dict().items()}
+    stats = list(zip(one_stats, [seq.train_iteration() for _ in range(2)]))
+    for _, b in stats:
+        assert all(np.isfinite(b[k]) for k in ('approx_kl', 'policy_loss', 'value_loss'))
+    # Both collect the same first rollout; their updates differ (the gradient crosses steps).
+    assert stats[0][0]['mean_reward'] == stats[0][1]['mean_reward']
+    assert stats[0][0]['policy_loss'] != stats[0][1]['policy_loss']
+    assert any(not torch.equal(start[k], v) for k, v in seq.model.state_dict().items())
+    with pytest.raises(ValueError, match='bptt_steps=5 must be >= 1 and divide rollout_steps=16'):
+        trainer(bptt_steps=5)
+
+
 def test_value_warmup_moves_only_the_value_head_and_fits_it():
     torch.set_num_threads(1)
     bank = pack_scenes([_accelerating_scene(), scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])

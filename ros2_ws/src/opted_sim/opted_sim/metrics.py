@@ -25,7 +25,9 @@ progress is not rescaled to the part of the log reachable within the simulated t
 """
 from __future__ import annotations
 
+import csv
 import dataclasses
+import io
 import json
 import math
 import os
@@ -316,6 +318,48 @@ def evaluate_scenes(batch: EpisodeBatch, config: MetricsConfig = MetricsConfig()
         collision_at_fault=collision_at_fault, collision_rear=collision_rear, offroad=offroad,
         corridor_exit=corridor_exit, infraction=collision_at_fault | offroad,
         distance_m=distance, log_length_m=route.length_m, cut_step=cut_step.astype(np.int64))
+
+
+SCENE_COLUMNS = ('scene', 'score', 'outcome', 'cut_step', 'progress', 'distance_m',
+                 'log_length_m', 'mean_speed_mps', 'log_mean_speed_mps')
+
+
+def scene_rows(batch: EpisodeBatch, results: SceneResults, scene_ids: Sequence[str],
+               dt: float = 0.1) -> list[dict]:
+    """One row per episode (SCENE_COLUMNS), to find what fails where: the outcome is the event
+    that failed the scene (at-fault collision, then off-road, then corridor exit; the window ends
+    at the first) or 'slow' (no failure, progress short of the saturation) or 'ok'; the two mean
+    speeds are the policy's and the log's over the same window [warmup_steps, cut_step], m/s."""
+    if len(scene_ids) != batch.num_episodes:
+        raise ValueError(f'scene_rows: {len(scene_ids)} scene ids for {batch.num_episodes} '
+                         'episodes')
+    rows = []
+    for i, name in enumerate(scene_ids):
+        lo, hi = batch.warmup_steps, int(results.cut_step[i])
+        steps = max(hi - lo, 1) * dt
+        log = batch.log_xy[i, lo:hi + 1][batch.log_valid[i, lo:hi + 1]]
+        log_m = float(np.linalg.norm(np.diff(log, axis=0), axis=1).sum()) if len(log) > 1 else 0.0
+        outcome = ('collision' if results.collision_at_fault[i] else
+                   'off-road' if results.offroad[i] else
+                   'corridor' if results.corridor_exit[i] else
+                   'slow' if results.score[i] < 1.0 else 'ok')
+        rows.append({'scene': name, 'score': float(results.score[i]), 'outcome': outcome,
+                     'cut_step': hi, 'progress': float(results.progress[i]),
+                     'distance_m': float(results.distance_m[i]),
+                     'log_length_m': float(results.log_length_m[i]),
+                     'mean_speed_mps': float(results.distance_m[i]) / steps,
+                     'log_mean_speed_mps': log_m / steps})
+    return rows
+
+
+def write_scene_csv(path: str | os.PathLike, rows: Sequence[Mapping]) -> None:
+    """The rows of `scene_rows` as CSV (atomic write; floats to 4 decimals)."""
+    out = io.StringIO()
+    writer = csv.DictWriter(out, SCENE_COLUMNS, lineterminator='\n')
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: f'{v:.4f}' if isinstance(v, float) else v for k, v in row.items()})
+    write_text_atomic(path, out.getvalue())
 
 
 def km_per_infraction(distance_m: np.ndarray, infraction: np.ndarray) -> float:

@@ -237,6 +237,27 @@ class PufferBaseline(nn.Module):
         return (z, z.clone())
 
     def forward(self, obs, state):
+        h, c = self.lstm(self._features(obs), state)
+        return self.mean(h), self.log_std, self.value(h).squeeze(-1), (h, c)
+
+    def unroll(self, obs, state, resets):
+        """Run L steps of k sequences, back-propagating through the LSTM state (PufferDrive's
+        sequence PPO). obs: tensors (k, L, ...); state: each sequence's state before its first
+        step; resets: (k, L) bool, the state restarts from zero before that step (an episode
+        ended at the step before). Returns mean (k, L, 2), log_std, value (k, L), last state."""
+        k, steps = resets.shape
+        x = self._features({name: v.reshape(k * steps, *v.shape[2:]) for name, v in obs.items()})
+        x = x.reshape(k, steps, -1)
+        keep = (~resets).to(x.dtype)[..., None]
+        h, c = state
+        out = []
+        for j in range(steps):
+            h, c = self.lstm(x[:, j], (h * keep[:, j], c * keep[:, j]))
+            out.append(h)
+        hs = torch.stack(out, 1)
+        return self.mean(hs), self.log_std, self.value(hs).squeeze(-1), (h, c)
+
+    def _features(self, obs):
         ego = self.ego_enc(self.ego_norm(obs['ego']))
         agents = self.agent_enc(self.agent_norm(obs['agents']))
         agents = agents.masked_fill(~obs['agent_mask'].bool()[..., None], -1e9).amax(1)
@@ -244,9 +265,7 @@ class PufferBaseline(nn.Module):
         roads = self.road_enc(_road_inputs(obs, self.road_norm))
         roads = roads.masked_fill(~obs['road_mask'].bool()[..., None], -1e9).amax(1)
         roads = torch.where(obs['road_mask'].bool().any(1, keepdim=True), roads, 0.0)
-        x = self.project(torch.cat([ego, agents, roads], -1))
-        h, c = self.lstm(x, state)
-        return self.mean(h), self.log_std, self.value(h).squeeze(-1), (h, c)
+        return self.project(torch.cat([ego, agents, roads], -1))
 
 
 def build_teacher(config: TeacherConfig) -> nn.Module:

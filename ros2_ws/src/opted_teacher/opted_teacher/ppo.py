@@ -42,6 +42,11 @@ class PPOConfig:
     minibatches: int = field(default=4, metadata={'doc': 'minibatches per epoch'})
     max_grad_norm: float = field(default=0.5, metadata={'doc': 'gradient clip'})
     seed: int = field(default=0, metadata={'doc': 'seeds torch and numpy generators'})
+    bptt_steps: int = field(default=1, metadata={
+        'doc': 'recurrent policies: back-propagation through time over sequences of this many '
+               'steps of one env (minibatches draw whole sequences; rollout_steps must be a '
+               'multiple). 1: every step restarts from its stored, detached state. PufferDrive '
+               'trains its LSTM on 32-step sequences'})
     update_normalisation: bool = field(default=True, metadata={
         'doc': "update the policy's running input statistics from the rollouts; off to fine-tune "
                'a policy whose statistics come from elsewhere (RLFT from BC: 8,192 RLFT states '
@@ -117,6 +122,9 @@ class PPOTrainer:
         if sim.num_envs != config.num_envs:
             raise ValueError(f'simulator has {sim.num_envs} envs, PPOConfig.num_envs is '
                              f'{config.num_envs}')
+        if config.bptt_steps < 1 or config.rollout_steps % config.bptt_steps:
+            raise ValueError(f'PPOConfig.bptt_steps={config.bptt_steps} must be >= 1 and divide '
+                             f'rollout_steps={config.rollout_steps}')
         self.sim, self.reward_fn, self.config = sim, reward_fn, config
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
@@ -201,28 +209,50 @@ class PPOTrainer:
         actions, old_logp = flat(torch.stack(act_buf)), flat(torch.stack(logp_buf))
         old_values, adv, returns = flat(values), flat(adv), flat(returns)
         if recurrent:
-            # Truncated BPTT of length one: each step restarts from its stored (detached) state.
+            # Each step's stored (detached) state: where a sequence starts (or, with
+            # bptt_steps 1, every step) back-propagation through time starts from it.
             states = tuple(flat(torch.stack([s[i] for s in state_buf])) for i in range(2))
+        # Minibatches draw units: single rows, or with sequence BPTT whole sequences of L steps
+        # of one env (flat row t * n + env for t = k L .. k L + L - 1).
+        seq = c.bptt_steps if recurrent else 1
+        if seq > 1:
+            sequences = (torch.arange(steps).reshape(steps // seq, 1, seq) * n
+                         + torch.arange(n).reshape(1, n, 1)).reshape(-1, seq)
+            ended = flat(torch.stack(end_buf)).bool()
         stats = {'approx_kl': [], 'clipfrac': [], 'policy_loss': [], 'value_loss': [],
                  'entropy': []}
         size = steps * n
-        mb = size // c.minibatches
+        units = size // seq
+        per_mb = units // c.minibatches
+        mb = per_mb * seq
+        per_pass = max(1, self.chunk // seq)
         warming = self.iteration < c.value_warmup_iterations
         for _ in range(c.epochs):
-            order = torch.from_numpy(self.rng.permutation(size))
-            for start in range(0, size - mb + 1, mb):
-                idx = order[start:start + mb]
-                adv_mb = adv[idx]
-                adv_mb = (adv_mb - adv_mb.mean()) / (adv_mb.std() + 1e-8)
+            order = torch.from_numpy(self.rng.permutation(units))
+            for start in range(0, units - per_mb + 1, per_mb):
+                picked = order[start:start + per_mb]
+                idx = picked if seq == 1 else sequences[picked].reshape(-1)
+                adv_mean, adv_std = adv[idx].mean(), adv[idx].std() + 1e-8
                 self.optimiser.zero_grad()
                 # The minibatch's losses are means over its rows: their gradient is accumulated
                 # over chunks of rows (the same sums up to float rounding; see `chunk`).
                 sums = torch.zeros(4)     # policy loss, value loss, approx-KL, clipped ratios
-                for lo in range(0, mb, self.chunk):
-                    rows, a = idx[lo:lo + self.chunk], adv_mb[lo:lo + self.chunk]
-                    batch = {k: v[rows] for k, v in obs.items()}
-                    state = tuple(s[rows] for s in states) if recurrent else None
-                    mean, log_std, value, _ = self.model(batch, state)
+                for lo in range(0, per_mb, per_pass):
+                    if seq == 1:
+                        rows = picked[lo:lo + per_pass]
+                        batch = {k: v[rows] for k, v in obs.items()}
+                        state = tuple(s[rows] for s in states) if recurrent else None
+                        mean, log_std, value, _ = self.model(batch, state)
+                    else:
+                        grid = sequences[picked[lo:lo + per_pass]]              # (k, L) rows
+                        rows = grid.reshape(-1)
+                        resets = torch.zeros(grid.shape, dtype=torch.bool)
+                        resets[:, 1:] = ended[grid[:, :-1]]
+                        mean, log_std, value, _ = self.model.unroll(
+                            {k: v[grid] for k, v in obs.items()},
+                            tuple(s[grid[:, 0]] for s in states), resets)
+                        mean, value = mean.reshape(len(rows), -1), value.reshape(-1)
+                    a = (adv[rows] - adv_mean) / adv_std
                     logp = gaussian_log_prob(mean, log_std, actions[rows])
                     log_ratio = logp - old_logp[rows]
                     ratio = log_ratio.exp()

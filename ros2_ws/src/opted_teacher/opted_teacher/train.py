@@ -26,7 +26,8 @@ from opted_teacher.ppo import (PPOConfig, PPOTrainer, keep_freed_memory, truncat
 
 SETTINGS = ('scenes', 'kind', 'reward', 'num_envs', 'rollout_steps', 'max_agents', 'max_roads',
             'width', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed', 'init_from',
-            'bc_init_epochs')
+            'bc_init_epochs', 'bptt_steps')
+IMPLIED = {'bptt_steps': 1}     # runs recorded before the setting existed
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--minibatches', type=int, default=4)
     p.add_argument('--entropy-coef', type=float, default=0.001)
     p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--bptt-steps', type=int, default=1,
+                   help='--kind puffer: back-propagate through time over sequences of this many '
+                        'steps (PufferDrive: 32; it must divide --rollout-steps); 1: one step')
     p.add_argument('--init-from', default='', help='teacher.pt to fine-tune from')
     p.add_argument('--bc-init-epochs', type=int, default=0,
                    help='warm start: epochs of behaviour cloning on the logs before PPO '
@@ -81,7 +85,7 @@ def main(argv=None) -> int:
     keep_freed_memory()
     run = args.run_dir
     settings = {k: getattr(args, k) for k in SETTINGS}
-    if not pin_settings(run, settings, 'train-teacher'):
+    if not pin_settings(run, settings, 'train-teacher', IMPLIED):
         return 2
 
     scenes = load_scene_set(args.scenes, progress=True)
@@ -92,7 +96,8 @@ def main(argv=None) -> int:
     reward = DenseRouteReward() if args.reward == 'dense' else SparseGoalReward()
     trainer = PPOTrainer(sim, reward, PPOConfig(
         num_envs=args.num_envs, rollout_steps=args.rollout_steps, lr=args.lr, epochs=args.epochs,
-        minibatches=args.minibatches, entropy_coef=args.entropy_coef, seed=args.seed),
+        minibatches=args.minibatches, entropy_coef=args.entropy_coef, seed=args.seed,
+        bptt_steps=args.bptt_steps),
         TeacherConfig(kind=args.kind, width=args.width))
     checkpoint = run / 'checkpoint.pt'
     if checkpoint.exists():

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections import Counter
 from pathlib import Path
 
 import torch
@@ -53,7 +54,13 @@ def main(argv=None) -> int:
     parser.add_argument('--scenes', default='womd:test', help='scene set (see scenes/sources.py)')
     parser.add_argument('--name', default=None, help='row name in the table')
     parser.add_argument('--out', type=Path, default=None, help='write <out>.json and <out>.md')
+    parser.add_argument('--per-scene', action='store_true',
+                        help='also write <out>-scenes.csv: score, outcome (collision, off-road, '
+                             'corridor, slow, ok), progress and mean speed against the log\'s, '
+                             'per episode')
     args = parser.parse_args(argv)
+    if args.per_scene and args.out is None:
+        parser.error('--per-scene needs --out (it writes <out>-scenes.csv)')
     torch.set_num_threads(1)
     scenes = load_scene_set(args.scenes)
     bank = pack_scenes(scenes)
@@ -69,7 +76,8 @@ def main(argv=None) -> int:
         policy = PlanFollowingTeacher(Lambda(Simulator(bank, 1, sim_config), policy, 40),
                                       MPCConfig(friction_circle=args.friction_circle))
     start = time.perf_counter()
-    result = evaluate(drive(bank, policy, sim_config))
+    driven = drive(bank, policy, sim_config)
+    result = evaluate(driven)
     result['wall_s'] = time.perf_counter() - start
     name = args.name or (Path(args.checkpoint).stem if args.checkpoint else args.policy)
     table = metrics.markdown_table({name: {k: {'mean': v} for k, v in result.items()
@@ -81,4 +89,13 @@ def main(argv=None) -> int:
                                                             'metrics': result})
         metrics.write_text_atomic(args.out.with_suffix('.md'), table)
         print(f'wrote {args.out.with_suffix(".json")} and .md')
+    if args.per_scene:
+        rows = metrics.scene_rows(driven.batch, metrics.evaluate_scenes(driven.batch),
+                                  bank.scene_ids, sim_config.dt)
+        path = args.out.parent / f'{args.out.name}-scenes.csv'
+        metrics.write_scene_csv(path, rows)
+        outcomes = Counter(r['outcome'] for r in rows)
+        print('per scene: ' + ', '.join(f'{k} {outcomes[k]}' for k in
+                                        ('ok', 'slow', 'collision', 'off-road', 'corridor'))
+              + f'; wrote {path}')
     return 0
