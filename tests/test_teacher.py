@@ -196,6 +196,25 @@ def test_sequence_bptt_ppo_trains_and_checks_its_length():
         trainer(bptt_steps=5)
 
 
+def test_random_starts_spread_over_the_log_and_keep_its_last_seconds():
+    bank = pack_scenes([_accelerating_scene(), scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])
+
+    def trainer(**kw):
+        return PPOTrainer(Simulator(bank, 64, SimConfig(max_agents=4, max_roads=8)),
+                          DenseRouteReward(), PPOConfig(num_envs=64, seed=1, **kw),
+                          TeacherConfig(width=16, heads=2))
+    assert (trainer().sim.state.start == 0).all()
+    late = trainer(random_start_s=20.0).sim.state      # capped by the 3 s of log kept
+    spread = trainer(random_start_s=2.0).sim.state
+    last = bank.num_steps[late.scene] - 1
+    assert late.start.max() <= (last - 30).max() and late.start.max() > 20
+    assert spread.start.max() <= 20 and len(np.unique(spread.start)) > 10
+    np.testing.assert_array_equal(spread.t, spread.start)
+    # the ego is placed on its logged state there, and route completion counts from there
+    sim = Simulator(bank, 64, SimConfig(max_agents=4, max_roads=8))
+    np.testing.assert_allclose(spread.ego, sim.log_ego_state(spread.scene, spread.start))
+
+
 def test_value_warmup_moves_only_the_value_head_and_fits_it():
     torch.set_num_threads(1)
     bank = pack_scenes([_accelerating_scene(), scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])

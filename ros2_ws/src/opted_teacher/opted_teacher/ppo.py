@@ -42,6 +42,13 @@ class PPOConfig:
     minibatches: int = field(default=4, metadata={'doc': 'minibatches per epoch'})
     max_grad_norm: float = field(default=0.5, metadata={'doc': 'gradient clip'})
     seed: int = field(default=0, metadata={'doc': 'seeds torch and numpy generators'})
+    random_start_s: float = field(default=0.0, metadata={
+        'doc': 's, episodes start at a log time drawn uniformly from [0, this] (leaving at least '
+               'min_episode_s of log) instead of the log\'s first step, so that the states the '
+               'log reaches later (mid-turn, after the start of a queue) are trained on even by '
+               'a policy that would not reach them itself. 0: always the first step'})
+    min_episode_s: float = field(default=3.0, metadata={
+        'doc': 's of log a randomly started episode keeps at least'})
     bptt_steps: int = field(default=1, metadata={
         'doc': 'recurrent policies: back-propagation through time over sequences of this many '
                'steps of one env (minibatches draw whole sequences; rollout_steps must be a '
@@ -135,11 +142,24 @@ class PPOTrainer:
         self.run_dir = Path(run_dir) if run_dir else None
         self.episode_return = np.zeros(config.num_envs)
         self.finished_returns: list[float] = []
-        self.sim.reset(self._draw(config.num_envs))
+        self.reset_envs(np.arange(config.num_envs))
         self.state = self.model.initial_state(config.num_envs)
 
     def _draw(self, count: int) -> np.ndarray:
         return self.rng.integers(0, self.sim.bank.num_scenes, count)
+
+    def reset_envs(self, envs: np.ndarray) -> None:
+        """Start new episodes in `envs`: drawn scenes, at the first log step or (random_start_s)
+        at a drawn one."""
+        scenes = self._draw(len(envs))
+        c, dt = self.config, self.sim.config.dt
+        if c.random_start_s <= 0:
+            self.sim.reset(scenes, envs=envs)
+            return
+        keep = int(round(c.min_episode_s / dt))
+        latest = np.clip(self.sim.bank.num_steps[scenes] - 1 - keep, 0,
+                         int(round(c.random_start_s / dt)))
+        self.sim.reset(scenes, self.rng.integers(0, latest + 1), envs=envs)
 
     # ------------------------------------------------------------------------------ rollout
     @torch.no_grad()
@@ -176,7 +196,7 @@ class PPOTrainer:
                 done = np.nonzero(end)[0]
                 self.finished_returns.extend(self.episode_return[done].tolist())
                 self.episode_return[done] = 0.0
-                self.sim.reset(self._draw(len(done)), envs=done)
+                self.reset_envs(done)
                 next_state = self._reset_state(next_state, torch.from_numpy(end))
             obs, self.state = obs_to_torch(self.sim.obs), next_state
         last_value = self.model(obs, self.state)[2]

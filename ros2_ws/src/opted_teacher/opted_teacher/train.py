@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from opted_sim.bank import BankConfig, pack_scenes
@@ -26,8 +27,8 @@ from opted_teacher.ppo import (PPOConfig, PPOTrainer, keep_freed_memory, truncat
 
 SETTINGS = ('scenes', 'kind', 'reward', 'num_envs', 'rollout_steps', 'max_agents', 'max_roads',
             'width', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed', 'init_from',
-            'bc_init_epochs', 'bptt_steps')
-IMPLIED = {'bptt_steps': 1}     # runs recorded before the setting existed
+            'bc_init_epochs', 'bptt_steps', 'random_start_s')
+IMPLIED = {'bptt_steps': 1, 'random_start_s': 0.0}   # runs recorded before the settings existed
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -48,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--minibatches', type=int, default=4)
     p.add_argument('--entropy-coef', type=float, default=0.001)
     p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--random-start-s', type=float, default=0.0,
+                   help='start episodes at a log time drawn from [0, this] s (keeping 3 s of log) '
+                        'instead of the first step; 0: the first step')
     p.add_argument('--bptt-steps', type=int, default=1,
                    help='--kind puffer: back-propagate through time over sequences of this many '
                         'steps (PufferDrive: 32; it must divide --rollout-steps); 1: one step')
@@ -97,7 +101,7 @@ def main(argv=None) -> int:
     trainer = PPOTrainer(sim, reward, PPOConfig(
         num_envs=args.num_envs, rollout_steps=args.rollout_steps, lr=args.lr, epochs=args.epochs,
         minibatches=args.minibatches, entropy_coef=args.entropy_coef, seed=args.seed,
-        bptt_steps=args.bptt_steps),
+        bptt_steps=args.bptt_steps, random_start_s=args.random_start_s),
         TeacherConfig(kind=args.kind, width=args.width))
     checkpoint = run / 'checkpoint.pt'
     if checkpoint.exists():
@@ -118,7 +122,7 @@ def main(argv=None) -> int:
         print(f'behaviour cloning on {len(actions):,} logged states: loss per epoch '
               + ', '.join(f'{x:.4f}' for x in losses))
         del obs, actions
-        sim.reset(trainer._draw(args.num_envs))
+        trainer.reset_envs(np.arange(args.num_envs))
     extra = {'sim_config': {'max_agents': args.max_agents, 'max_roads': args.max_roads},
              'trained_on': args.scenes, 'reward': args.reward}
     from tqdm import tqdm
