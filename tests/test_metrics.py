@@ -1,6 +1,8 @@
 """Hand-computed cases for the AlpaSim metrics (paper Eq. 3), ADE, jerk W1 and the reports."""
 import json
 import math
+import os
+import stat
 
 import numpy as np
 import pytest
@@ -289,6 +291,22 @@ def test_json_is_atomic_and_keeps_infinity(tmp_path):
     assert loaded['aggregate'] == report
     assert loaded['scenes']['score'] == [pytest.approx(0.625)]
     assert loaded['scenes']['cut_step'] == [50]
+
+
+def test_atomic_writes_get_a_normal_file_mode_and_keep_a_replaced_one(tmp_path):
+    from opted_sim.atomic import write_text_atomic
+    old = os.umask(0o027)
+    try:
+        fresh = tmp_path / 'fresh.md'
+        write_text_atomic(fresh, 'a')
+        assert stat.S_IMODE(fresh.stat().st_mode) == 0o640     # 0o666 less the umask
+        kept = tmp_path / 'kept.md'
+        kept.write_text('old')
+        kept.chmod(0o600)
+        write_text_atomic(kept, 'new')
+        assert stat.S_IMODE(kept.stat().st_mode) == 0o600 and kept.read_text() == 'new'
+    finally:
+        os.umask(old)
 
 
 def test_latency_summary_in_milliseconds():
