@@ -68,7 +68,7 @@ class SimState:
     route_k: np.ndarray    # (N,) int64, route segment of the last projection
     rc: np.ndarray         # (N,) float64, running max route completion in [0, 1]
     goal_step: np.ndarray  # (N,) int64, log step whose ego position is the route goal
-    goal_hit: np.ndarray   # (N,) bool, the current route goal has been reached (sparse reward pays once)
+    goal_hit: np.ndarray   # (N,) bool, the current route goal was reached already
 
     def copy(self) -> 'SimState':
         return SimState(**{f.name: getattr(self, f.name).copy() for f in dataclasses.fields(self)})

@@ -594,14 +594,15 @@ def table3(argv=None) -> int:
             if (run / 'made.json').exists():
                 made_by[folder] = json.loads((run / 'made.json').read_text())
     wall = time.perf_counter() - started
+    made = [m for ms in made_by.values() for m in ms]
     command = 'scripts/opted experiment table3 ' + shlex.join(argv if argv is not None
                                                                 else sys.argv[2:])
     parts = [f'# Table III analogue: vectorized policies in the render-free simulator\n\n'
              f'Command: `{command.strip()}`  \nCommit: {_commit()}  \nWall time of this '
              f'invocation: {wall:.0f} s (2 CPU cores; finished rows are reused from '
              f'{root}; the commit and wall time of each row: {args.out}.json, rows_made_by; '
-             f'all rows together took {sum(m["wall_s"] for ms in made_by.values() for m in ms):.0f}'
-             f' s, commits {", ".join(sorted({m["commit"] for ms in made_by.values() for m in ms}))})  '
+             f'all rows together took {sum(m["wall_s"] for m in made):.0f} s, commits '
+             f'{", ".join(sorted({m["commit"] for m in made}))})  '
              f'\nFine-tuning scenes: {args.scenes}; OPTED '
              f'{args.opted_iterations} iterations of 32 episodes, RLFT {args.rlft_iterations} PPO '
              f'iterations of 256 x 32 steps; {args.seeds} training seed(s) per fine-tuned row '
