@@ -121,7 +121,8 @@ def test_label_server_entry_point_answers_across_processes(ros_context, tmp_path
         # Stopped the way `ros2 launch` stops it: SIGINT, then SIGTERM if the process is still
         # there (launch escalates after a timeout); either is a clean exit, not a traceback. (One
         # CI run of the whole suite on a loaded 2-core machine saw the process outlive 60 s of
-        # SIGINT; it did not recur in 20 runs of this test.)
+        # SIGINT; it did not recur in 11 runs of this test alone, 3 of its file and 1 of the
+        # suite; the cause is not known.)
         for sig in (signal.SIGINT, signal.SIGTERM):
             proc.send_signal(sig)
             try:

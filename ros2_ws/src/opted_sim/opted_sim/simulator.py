@@ -219,7 +219,8 @@ class Simulator:
 
     def refresh(self) -> None:
         """Recompute measurements and observations of every env from its current state (e.g. after
-        restoring a saved SimState); idempotent for a state reached by stepping."""
+        restoring a saved SimState); idempotent for a state reached by stepping, except that
+        `goal_first` reads False there (the goal was counted on the step that reached it)."""
         _refresh_kernel(np.arange(self.num_envs), False, False, *self._args())
 
     def fork(self, rows: np.ndarray) -> 'Simulator':
