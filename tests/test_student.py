@@ -8,7 +8,7 @@ import re
 import numpy as np
 import pytest
 import torch
-from hand_scenes import scene_with
+from hand_scenes import scene_with, straight_road
 from helpers import torch_threads
 
 from opted_sim.bank import pack_scenes
@@ -122,16 +122,18 @@ def test_navigation_command_straight_left_right():
 
 
 class CountingRenderer:
-    """Every image of the n-th render() call (from 0) has pixel value n."""
+    """Every image of the n-th render() call (from 0) has pixel value n; each call's steps and
+    ego states are kept in `calls_made`."""
 
     def __init__(self):
-        self.calls = 0
+        self.calls, self.calls_made = 0, []
 
     def render(self, bank, scenes, steps, ego, cameras, rng=None):
         c = cameras[0]
         out = np.full((len(scenes), len(cameras), c.height_px, c.width_px, 3), self.calls,
                       np.uint8)
         self.calls += 1
+        self.calls_made.append((np.array(steps), np.array(ego)))
         return out
 
 
@@ -139,21 +141,56 @@ def test_student_observer_frame_history_strided_oldest_first():
     scene = scene_with([AWAY])
     bank = pack_scenes([scene, scene])
     sim = Simulator(bank, 1)
-    observer = StudentObserver(CountingRenderer(), [CAMERA], frames=3, frame_stride=2)
+    renderer = CountingRenderer()
+    observer = StudentObserver(renderer, [CAMERA], frames=3, frame_stride=2)
     scenes = np.array([0, 1])
+
+    def call_of(time):
+        """The render call that drew the camera at `time` (steps from the first observe): call 0
+        is step 0's image, calls 1-4 the history before it (4, 3, 2, 1 steps back), then one per
+        step."""
+        return 0 if time == 0 else (5 + time if time < 0 else 4 + time)
+
     for t in range(8):
         ego = sim.log_ego_state(scenes, np.full(2, t))
         obs = observer.observe(bank, scenes, np.full(2, t), ego)
         assert obs.frames.shape == (2, 3, 1, CAMERA.height_px, CAMERA.width_px, 3)
-        # Frames of calls t-4, t-2, t; before that history exists the oldest (call 0) repeats.
-        expected = [max(0, t - 4), max(0, t - 2), t]
+        expected = [call_of(t - 4), call_of(t - 2), call_of(t)]
         assert [int(obs.frames[0, j].min()) for j in range(3)] == expected
         assert [int(obs.frames[1, j].max()) for j in range(3)] == expected
         assert np.allclose(obs.speed, 10.0) and obs.command.tolist() == [Command.STRAIGHT] * 2
-    # reset() starts a new history: every frame is the newest image.
+    # The history before step 0 shows the ego put back along its heading at its speed (10 m/s,
+    # 0.1 s steps), the other agents at the log's first step.
+    start = sim.log_ego_state(scenes, np.zeros(2, np.int64))
+    for call, back in zip(range(1, 5), (4, 3, 2, 1)):
+        steps, ego = renderer.calls_made[call]
+        assert steps.tolist() == [0, 0]
+        assert np.allclose(ego[:, 0], start[:, 0] - back * 1.0) and np.allclose(ego[:, 1:],
+                                                                                  start[:, 1:])
+    # reset() starts a new history; a single-frame observer renders no history.
     observer.reset()
-    obs = observer.observe(bank, scenes, np.zeros(2, np.int64), sim.log_ego_state(scenes, [0, 0]))
-    assert np.all(obs.frames == 8)
+    obs = observer.observe(bank, scenes, np.zeros(2, np.int64), start)
+    assert [int(obs.frames[0, j].min()) for j in range(3)] == [13, 15, 12]
+    single = StudentObserver(CountingRenderer(), [CAMERA])
+    assert np.all(single.observe(bank, scenes, np.zeros(2, np.int64), start).frames == 0)
+    assert single.renderer.calls == 1
+
+
+def test_past_frames_share_the_newest_frames_look_and_leave_the_stream_as_before():
+    """With a random look, the history's images are drawn from the newest image's generator
+    state, and the caller's generator ends where one render would have left it."""
+    scene = scene_with([AWAY], roads=straight_road())
+    bank = pack_scenes([scene])
+    renderer = Rasterizer([scene])
+    ego = Simulator(bank, 1).log_ego_state(np.zeros(1, np.int64), np.zeros(1, np.int64))
+    ego[:, 3] = 0.0                                    # standing: every past image is the same view
+    video = StudentObserver(renderer, [CAMERA], frames=2, frame_stride=1)
+    rng, twin = np.random.default_rng(5), np.random.default_rng(5)
+    obs = video.observe(bank, np.zeros(1, np.int64), np.zeros(1, np.int64), ego, rng)
+    single = renderer.render(bank, np.zeros(1, np.int64), np.zeros(1, np.int64), ego, [CAMERA],
+                             twin)
+    assert np.array_equal(obs.frames[:, 0], single) and np.array_equal(obs.frames[:, 1], single)
+    assert rng.integers(1 << 30) == twin.integers(1 << 30)
 
 
 # --- open-loop data ------------------------------------------------------------------------------
@@ -252,7 +289,12 @@ def test_output_and_latent_shapes():
         assert ltf(observation(3, 1)).shape == (3, 8, 2)
         assert vavam(observation(3, 4)).shape == (3, 6, 2)
         assert ltf.encode(observation(3, 1).frames).shape == (3, 32)
-        assert vavam.encode(observation(2, 4).frames).shape == (2, 32)
+        # The VaVAM latent: the CNN's 32 values, then 3 frame pairs of odometry features (49
+        # speed bins, 7 yaw bins, the two soft arg-minima).
+        assert vavam.encode(observation(2, 4).frames).shape == (2, 32 + 3 * (49 + 7 + 2))
+        assert vavam.latent_size == 206 and ltf.latent_size == 32
+        plain = VaVAMStudent(vavam_config(**SMALL, odometry=False))
+        assert plain.encode(observation(2, 4).frames).shape == (2, 32)
         x = frames_to_tensor(observation(2, 4).frames)
         assert x.shape == (2, 12, CAMERA.height_px, CAMERA.width_px)
         assert x.min() >= -1.0 and x.max() <= 1.0

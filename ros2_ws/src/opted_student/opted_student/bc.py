@@ -26,7 +26,8 @@ from opted_student.data import LogSamples, ade, constant_velocity
 from opted_student.models import (build_student, ltf_config, measurements_to_tensors,
                                   save_student, vavam_config)
 
-SETTINGS = ('student', 'scenes', 'batch', 'lr', 'width', 'seed', 'randomize', 'ground_texture')
+SETTINGS = ('student', 'scenes', 'batch', 'lr', 'width', 'seed', 'randomize', 'ground_texture',
+            'odometry')
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -48,10 +49,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--lr', type=float, default=5e-4, help='(action student: 1e-3 is usual)')
     p.add_argument('--width', type=int, default=32,
                    help='channels of the first conv layer (vectorized students: token width)')
-    p.add_argument('--ground-texture', type=float, default=0.0,
+    p.add_argument('--ground-texture', type=float, default=None,
                    help="the camera's world-anchored ground texture contrast "
-                        '(CameraSpec.ground_texture; 0: flat ground, what the shipped students '
-                        'saw; results/vavam-ground-texture used 0.15)')
+                        '(CameraSpec.ground_texture; 0: flat ground). Default: the student\'s '
+                        'camera, flat for ltf, 0.15 for vavam with odometry')
+    p.add_argument('--odometry', type=int, choices=(0, 1), default=None,
+                   help='vavam: 1 reads the speed by ground-plane visual odometry '
+                        '(StudentConfig.odometry, the default), 0 from the CNN latent (the '
+                        'student before it); ltf: 0 only')
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--randomize', type=int, default=1,
                    help='1: random appearance per training sample, 0: canonical look')
@@ -134,13 +139,25 @@ def main(argv=None) -> int:
         return pretrain_waypoint_student(args)
     torch.set_num_threads(args.threads)
     run = args.run_dir
+    if args.odometry is None:
+        args.odometry = int(args.student == 'vavam')
+    if args.odometry and args.student != 'vavam':
+        print(f'opted pretrain-student: --odometry 1 is for the vavam student, not '
+              f'{args.student}', file=sys.stderr)
+        return 2
+    kind = {'odometry': bool(args.odometry)} if args.student == 'vavam' else {}
     make_config = ltf_config if args.student == 'ltf' else vavam_config
+    camera = make_config(**kind).camera
+    if args.ground_texture is None:
+        args.ground_texture = camera.ground_texture
     settings = {k: getattr(args, k) for k in SETTINGS}
-    if not pin_settings(run, settings, 'pretrain-student', implied={'ground_texture': 0.0}):
+    # Runs made before a setting existed had what it now names: flat ground, no odometry.
+    if not pin_settings(run, settings, 'pretrain-student',
+                        implied={'ground_texture': 0.0, 'odometry': 0}):
         return 2
 
-    config = make_config(width=args.width, camera=dataclasses.replace(
-        make_config().camera, ground_texture=args.ground_texture))
+    config = make_config(width=args.width, **kind, camera=dataclasses.replace(
+        camera, ground_texture=args.ground_texture))
     train_scenes = load_scene_set(args.scenes, progress=True)
     eval_scenes = load_scene_set(args.eval_scenes)
     target_scenes = load_scene_set(args.target_scenes)
@@ -187,6 +204,10 @@ def main(argv=None) -> int:
             'trained_on': args.scenes, 'steps': step, 'command': 'opted pretrain-student ' +
             ' '.join(argv if argv is not None else sys.argv[1:])})
 
+    log = run / 'log.csv'
+    # An ego-motion student's held-out speed error joins the log (not in a log begun without it).
+    speed_column = config.ego_motion and config.kind == 'vavam' and (
+        not log.exists() or 'speed_mae_pretrain' in log.read_text().split('\n', 1)[0])
     bar = tqdm(total=args.steps, initial=step, unit='step', desc=f'bc {args.student}')
     started, running = time.perf_counter(), None
     while step < args.steps:
@@ -207,12 +228,18 @@ def main(argv=None) -> int:
         bar.set_postfix(loss=f'{running:.4f}')
         row = {'step': step, 'loss': loss.item(), 'lr': sched.get_last_lr()[0],
                'ade_pretrain': '', 'ade_target': '', 'cv_pretrain': '', 'cv_target': ''}
+        if speed_column:
+            row['speed_mae_pretrain'] = ''
         if step % args.eval_every == 0 or step == args.steps:
             for name, ev in evals.items():
                 row[f'ade_{name}'], row[f'cv_{name}'] = ev(model), ev.cv_ade
+            speed = ''
+            if speed_column:
+                row['speed_mae_pretrain'] = evals['pretrain'].speed_error(model)[0]
+                speed = f", speed read off the video {row['speed_mae_pretrain']:.3f} m/s MAE"
             bar.write(f"step {step}: ADE@3s pretrain {row['ade_pretrain']:.3f} m "
                       f"(CV {row['cv_pretrain']:.3f}), target {row['ade_target']:.3f} m "
-                      f"(CV {row['cv_target']:.3f})")
+                      f"(CV {row['cv_target']:.3f}){speed}")
             write_log_row(run / 'log.csv', row)
             save()
             plot_curve(run / 'log.csv', run / 'curve.png')

@@ -29,12 +29,15 @@ import torch
 from torch import nn
 
 from opted_sim.render.camera import CameraSpec
+from opted_student.ego_motion import GroundOdometry, OdometrySpeedHead
 from opted_student.observation import CameraObservation
 
 FORMAT = 'opted-student-1'
 KINDS = ('ltf', 'vavam')
 # Waypoints are regressed in these units: metres / scale (x forward reaches ~80 m at 20 m/s).
 WAYPOINT_SCALE = (10.0, 2.0)
+# s per simulator step: the logs and the simulator run at 10 Hz (SimConfig.dt, GeneratorConfig.dt).
+SIM_DT_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -53,6 +56,11 @@ class StudentConfig:
         'doc': 'VaVAM: estimate the ego speed from the video (an auxiliary head trained on the '
                "car's measured speed, never an input) and let the flow model the plan's offset "
                'from driving on at that estimate'})
+    odometry: bool = field(default=False, metadata={
+        'doc': "VaVAM with ego_motion: read the speed by ground-plane visual odometry "
+               "(opted_student.ego_motion: the video's road surface registered under candidate "
+               'motions through the known camera calibration) instead of from the CNN latent; '
+               'wants a textured road (camera.ground_texture > 0)'})
     camera: CameraSpec = CameraSpec()
 
     def __post_init__(self):
@@ -60,6 +68,10 @@ class StudentConfig:
             raise ValueError(f"StudentConfig.kind: '{self.kind}' is not one of {KINDS}")
         if self.waypoints < 1 or self.frames < 1 or self.frame_stride < 1:
             raise ValueError('StudentConfig: waypoints, frames and frame_stride must be >= 1')
+        if self.odometry and not (self.kind == 'vavam' and self.ego_motion and self.frames >= 2):
+            raise ValueError(f'StudentConfig.odometry needs a vavam student with ego_motion and '
+                             f'at least 2 frames (kind {self.kind!r}, ego_motion '
+                             f'{self.ego_motion}, frames {self.frames})')
 
     @property
     def times(self) -> np.ndarray:
@@ -70,8 +82,16 @@ def ltf_config(**kw) -> StudentConfig:
     return StudentConfig(kind='ltf', waypoints=8, frames=1, **kw)
 
 
+# The VaVAM-like student's camera: the default one with a textured road surface, which its
+# ground-plane odometry reads the ego's motion from.
+VAVAM_GROUND_TEXTURE = 0.15
+
+
 def vavam_config(**kw) -> StudentConfig:
     kw.setdefault('ego_motion', True)
+    kw.setdefault('odometry', kw['ego_motion'])
+    kw.setdefault('camera', CameraSpec(ground_texture=VAVAM_GROUND_TEXTURE if kw['odometry']
+                                       else 0.0))
     return StudentConfig(kind='vavam', waypoints=6, frames=4, frame_stride=2, **kw)
 
 
@@ -121,8 +141,17 @@ class _Student(nn.Module):
     def input_channels(config: StudentConfig) -> int:
         return 3 * config.frames
 
+    @property
+    def latent_size(self) -> int:
+        """Width of `encode`'s output (what a buffer caches per state)."""
+        return self.config.latent
+
     def encode(self, frames: np.ndarray | torch.Tensor) -> torch.Tensor:
         x = frames if isinstance(frames, torch.Tensor) else frames_to_tensor(frames)
+        return self.perceive(x)
+
+    def perceive(self, x: torch.Tensor) -> torch.Tensor:
+        """Frames as `frames_to_tensor` lays them out -> the latent."""
         return self.backbone(self.prepare(x))
 
     def prepare(self, x: torch.Tensor) -> torch.Tensor:
@@ -219,9 +248,13 @@ class VaVAMStudent(_Student):
     With `config.ego_motion` the student also reads its own speed off the video: `speed_head` maps
     the latent to a speed estimate, trained on the car's measured speed (a training target only;
     the student never receives it), and the flow models the plan's offset from driving straight on
-    at the estimated speed, the prior the LTF-like student gets from its speedometer."""
+    at the estimated speed, the prior the LTF-like student gets from its speedometer.
 
-    PERCEPTION = ('backbone', 'speed_head')
+    With `config.odometry` the latent is the CNN's followed by the features of `GroundOdometry`
+    (the road's cost volume under candidate motions between successive frames), and the speed
+    head reads those: the geometric estimate plus a learned correction. The flow reads both."""
+
+    PERCEPTION = ('backbone', 'speed_head', 'odometry')
 
     @staticmethod
     def input_channels(config: StudentConfig) -> int:
@@ -251,11 +284,16 @@ class VaVAMStudent(_Student):
         k = config.waypoints
         self.register_buffer('target_mean', torch.zeros(k, 2))
         self.register_buffer('target_std', torch.tensor(WAYPOINT_SCALE).expand(k, 2).clone())
+        if config.odometry:
+            self.odometry = GroundOdometry(config.camera, config.frames,
+                                           config.frame_stride * SIM_DT_S)
         self.velocity = nn.Sequential(
-            nn.Linear(2 * k + 16 + config.latent + 3, config.hidden), nn.GELU(),
+            nn.Linear(2 * k + 16 + self.latent_size + 3, config.hidden), nn.GELU(),
             nn.Linear(config.hidden, config.hidden), nn.GELU(),
             nn.Linear(config.hidden, 2 * k))
-        if config.ego_motion:
+        if config.odometry:
+            self.speed_head = OdometrySpeedHead(self.odometry)
+        elif config.ego_motion:
             self.speed_head = nn.Sequential(nn.Linear(config.latent, 64), nn.GELU(),
                                             nn.Linear(64, 1))
         # The fixed noise sample inference starts from: the noise distribution's mean, so the plan
@@ -263,10 +301,22 @@ class VaVAMStudent(_Student):
         # 2.0 m from zeros vs 3.9 m from one N(0, I) draw).
         self.register_buffer('noise', torch.zeros(2 * k))
 
+    @property
+    def latent_size(self) -> int:
+        return self.config.latent + (self.odometry.features if self.config.odometry else 0)
+
+    def perceive(self, x: torch.Tensor) -> torch.Tensor:
+        latent = self.backbone(self.prepare(x))
+        if self.config.odometry:
+            latent = torch.cat([latent, self.odometry(x)], dim=1)
+        return latent
+
     def estimate_speed(self, latent: torch.Tensor) -> torch.Tensor:
         """(B,) m/s read off the video (ego_motion students; zeros otherwise)."""
         if not self.config.ego_motion:
             return torch.zeros(latent.shape[0])
+        if self.config.odometry:
+            return self.speed_head(latent[:, self.config.latent:])
         return nn.functional.softplus(self.speed_head(latent)[:, 0]) * 10.0
 
     def _prior(self, latent: torch.Tensor, speed: torch.Tensor | None = None) -> torch.Tensor:

@@ -59,8 +59,8 @@ class FrameHistory:
     get the (B, F, C, H, W, 3) frames a sample holds, oldest first.
 
     frames: how many frames a sample holds (1, or the video student's context); frame_stride:
-    control steps between them. Before enough history exists the oldest frame repeats; a batch of
-    another size starts a new history.
+    control steps between them. A new history takes the images before it when given (`push`),
+    else its first image repeats; a batch of another size starts a new history.
     """
 
     def __init__(self, frames: int = 1, frame_stride: int = 1):
@@ -71,10 +71,25 @@ class FrameHistory:
     def reset(self):
         self._ring = None
 
-    def push(self, image: np.ndarray) -> np.ndarray:
-        if self._ring is None or self._ring.shape[0] != image.shape[0] or \
-                self._ring.shape[2:] != image.shape[1:]:
+    @property
+    def past_offsets(self) -> np.ndarray:
+        """Steps before the newest image of every older image the history keeps (oldest first):
+        what a new history's `past` holds."""
+        return np.arange(self.span - 1, 0, -1)
+
+    def fresh(self, image: np.ndarray) -> bool:
+        """Whether pushing `image` starts a new history (none yet, or another batch or size)."""
+        return self._ring is None or self._ring.shape[0] != image.shape[0] or \
+            self._ring.shape[2:] != image.shape[1:]
+
+    def push(self, image: np.ndarray, past: np.ndarray | None = None) -> np.ndarray:
+        """Add the newest (B, C, H, W, 3) image. A new history takes `past` (B, span - 1, C, H, W,
+        3), the images `past_offsets` steps before it, as its older images; without it the
+        newest image repeats."""
+        if self.fresh(image):
             self._ring = np.repeat(image[:, None], self.span, axis=1)
+            if past is not None and self.span > 1:
+                self._ring[:, :-1] = past
         else:
             self._ring = np.concatenate([self._ring[:, 1:], image[:, None]], axis=1)
         return np.ascontiguousarray(self._ring[:, ::self.frame_stride][:, -self.frames:])
@@ -102,7 +117,38 @@ class StudentObserver:
 
     def observe(self, bank: SceneBank, scenes: np.ndarray, steps: np.ndarray, ego: np.ndarray,
                 rng: np.random.Generator | None = None) -> CameraObservation:
-        """One control step of B rows (call once per simulator step, in order)."""
+        """One control step of B rows (call once per simulator step, in order). The first step of
+        a video student's history also renders what the camera saw before it (`past_frames`): a
+        car that starts an episode in motion has been filming, and a still video would tell an
+        ego-motion student that it stands."""
+        before = None if rng is None else rng.bit_generator.state
         image = self.renderer.render(bank, scenes, steps, ego, self.cameras, rng)
-        return CameraObservation(self.history.push(image), ego[:, 3].copy(), ego[:, 4].copy(),
-                                 navigation_command(bank, scenes, ego, self.command))
+        past = None
+        if self.history.frames > 1 and self.history.fresh(image):
+            after = None if rng is None else rng.bit_generator.state
+            past = self.past_frames(bank, scenes, steps, ego, rng, before)
+            if rng is not None:
+                rng.bit_generator.state = after
+        return CameraObservation(self.history.push(image, past), ego[:, 3].copy(),
+                                 ego[:, 4].copy(), navigation_command(bank, scenes, ego,
+                                                                      self.command))
+
+    def past_frames(self, bank: SceneBank, scenes: np.ndarray, steps: np.ndarray,
+                    ego: np.ndarray, rng: np.random.Generator | None = None,
+                    look: dict | None = None, dt: float = 0.1) -> np.ndarray:
+        """(B, span - 1, C, H, W, 3): the camera `past_offsets` steps of dt ago, the ego put back
+        along its heading at its current speed (its pose before the episode is not simulated) and
+        the other agents as logged then (at the first log step before the log begins). rng
+        None draws the canonical look; else each frame's look is drawn from rng set to `look`
+        (the state the newest frame's was drawn from), so a sample's frames share one look; rng
+        is left where the last draw put it."""
+        out = []
+        for k in self.history.past_offsets:
+            back = ego.copy()
+            back[:, 0] -= ego[:, 3] * k * dt * np.cos(ego[:, 2])
+            back[:, 1] -= ego[:, 3] * k * dt * np.sin(ego[:, 2])
+            if rng is not None:
+                rng.bit_generator.state = look
+            out.append(self.renderer.render(bank, scenes, np.maximum(steps - k, 0), back,
+                                            self.cameras, rng))
+        return np.stack(out, axis=1)

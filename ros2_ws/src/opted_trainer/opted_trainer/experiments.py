@@ -164,19 +164,20 @@ def _score_action_policy(model, bank, sim_config) -> float:
     return _vector_metrics(model, bank, sim_config, metrics.MetricsConfig())['scene_score']
 
 
-def _vector_opted_config(seed: int):
-    """The vectorized students' OPTED schedule: 32 episodes and 40 steps of 256 states per
-    iteration, AdamW 3e-4 over all parameters, one pass over the scenes."""
+def _vector_opted_config(seed: int, updates: int = 40):
+    """The vectorized students' OPTED schedule: 32 episodes and `updates` steps of 256 states
+    per iteration (40 unless told), AdamW 3e-4 over all parameters, one pass over the scenes."""
     from opted_trainer.opted import OptedConfig
-    return OptedConfig(scenes_per_iteration=32, updates_per_iteration=40, batch=256, lr=3e-4,
-                       epochs=1, seed=seed)
+    return OptedConfig(scenes_per_iteration=32, updates_per_iteration=updates, batch=256,
+                       lr=3e-4, epochs=1, seed=seed)
 
 
-def _action_opted(student, teacher, bank, sim_config, seed: int):
+def _action_opted(student, teacher, bank, sim_config, seed: int, updates: int = 40):
     """OPTED for the vectorized action student: the teacher labels the student's own states; all
     parameters updated with the forward KL (the schedule of experiment sample-efficiency)."""
     from opted_trainer.opted_action import ActionOptedTrainer
-    return ActionOptedTrainer(student, teacher, bank, _vector_opted_config(seed), sim_config)
+    return ActionOptedTrainer(student, teacher, bank, _vector_opted_config(seed, updates),
+                              sim_config)
 
 
 def _rlft(student, bank, sim_config, value_warmup: int, update_normalisation: bool, seed: int):
@@ -207,6 +208,9 @@ def sample_efficiency(argv=None) -> int:
     p.add_argument('--eval-scenes', default='gen:target:200:1000', help='held-out scenes')
     p.add_argument('--opted-iterations', type=int, default=60, help='32 episodes each')
     p.add_argument('--opted-eval-every', type=int, default=5)
+    p.add_argument('--opted-updates', type=int, default=40,
+                   help='OPTED gradient steps (batches of 256 buffer states) per iteration; '
+                        'episodes are what the experiment counts, updates are free in it')
     p.add_argument('--rlft-iterations', type=int, default=150,
                    help='PPO iterations (256 envs x 32 steps each)')
     p.add_argument('--rlft-eval-every', type=int, default=10)
@@ -237,7 +241,7 @@ def sample_efficiency(argv=None) -> int:
     print(f'teacher {teacher_score:.3f}, BC student {base_score:.3f} on {args.eval_scenes}')
     # OPTED: the teacher labels the student's own states; all parameters updated (forward KL)
     model, _ = load_teacher(args.student)
-    opted = _action_opted(model, teacher, bank, sim_config, seed=0)
+    opted = _action_opted(model, teacher, bank, sim_config, seed=0, updates=args.opted_updates)
     opted_curve = [(0, base_score)]
     for _ in range(args.opted_iterations):
         stats = opted.train_iteration()
