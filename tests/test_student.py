@@ -2,6 +2,7 @@
 samples from logs, the two models (shapes, determinism, frozen backbone, checkpoints, the decoder
 as bytes and what a student refuses of them) and that a few behaviour-cloning steps learn."""
 import dataclasses
+import json
 import math
 import re
 
@@ -578,3 +579,29 @@ def test_pin_settings_keeps_older_runs_resumable_and_refuses_a_changed_setting(t
                             implied)
     assert 'ground_texture=0.0, not 0.15' in capsys.readouterr().err
     assert not pin_settings(run, {'student': 'vavam', 'lr': 0.001}, 'p', implied)
+
+
+def test_pretrain_student_vavam_defaults_to_odometry_on_a_textured_road_and_resumes(tmp_path,
+                                                                                      capsys):
+    from opted_student.bc import main
+    from opted_student.models import load_student
+    run = tmp_path / 'bc'
+    small = ['--run-dir', str(run), '--scenes', 'gen:pretrain:3', '--eval-scenes',
+             'gen:pretrain:2:1000', '--target-scenes', 'gen:target:2:1000', '--batch', '4',
+             '--eval-every', '2', '--eval-samples', '8', '--threads', '1']
+    assert main(['--student', 'vavam', '--steps', '2'] + small) == 0
+    args = json.loads((run / 'args.json').read_text())
+    assert args['odometry'] == 1 and args['ground_texture'] == 0.15
+    model, payload = load_student(run / 'student.pt')
+    assert model.config.odometry and model.config.camera.ground_texture == 0.15
+    log = (run / 'log.csv').read_text().splitlines()
+    assert log[0].endswith(',speed_mae_pretrain') and float(log[-1].split(',')[-1]) >= 0.0
+    # The same command with more steps resumes; another setting is refused by name.
+    assert main(['--student', 'vavam', '--steps', '4'] + small) == 0
+    assert 'resumed' in capsys.readouterr().out
+    assert load_student(run / 'student.pt')[1]['steps'] == 4
+    assert main(['--student', 'vavam', '--steps', '4', '--odometry', '0', '--ground-texture',
+                 '0.15'] + small) == 2
+    assert 'odometry=1, not 0' in capsys.readouterr().err
+    assert main(['--student', 'ltf', '--odometry', '1'] + small[:2]) == 2
+    assert 'for the vavam student' in capsys.readouterr().err
