@@ -107,6 +107,8 @@ class GroundOdometry(nn.Module):
                              persistent=False)
         self.register_buffer('cand_valid', torch.tensor(valid.reshape(k, p), dtype=torch.float32),
                              persistent=False)
+        self.register_buffer('valid_count', self.cand_valid.sum(-1).clamp_min(1.0),
+                             persistent=False)
 
     @property
     def features(self) -> int:
@@ -117,8 +119,7 @@ class GroundOdometry(nn.Module):
         """(B, F - 1, speed_bins, yaw_bins) mean capped L1 between each newer frame's ground points
         and their images in the older frame under each candidate motion."""
         b, f = x.shape[0], self.frames
-        per_frame = x.shape[1] // f
-        gray = torch.stack([x[:, i * per_frame:i * per_frame + 3].mean(1) for i in range(f)], 1)
+        gray = x.view(b, f, x.shape[1] // f, *x.shape[2:])[:, :, :3].mean(2)   # first camera
         older = gray[:, :-1].reshape(b * (f - 1), 1, *gray.shape[2:])
         newer = gray[:, 1:].reshape(b * (f - 1), 1, *gray.shape[2:])
         n, (_, k, p, _) = older.shape[0], self.cand_grid.shape
@@ -126,7 +127,7 @@ class GroundOdometry(nn.Module):
         ref = nn.functional.grid_sample(newer, self.ref_grid.expand(n, -1, -1, -1), **sample)
         cand = nn.functional.grid_sample(older, self.cand_grid.expand(n, -1, -1, -1), **sample)
         diff = (cand[:, 0] - ref[:, 0]).abs().clamp_max_(self.grid_spec.cost_cap)   # (n, K, P)
-        cost = (diff * self.cand_valid).sum(-1) / self.cand_valid.sum(-1).clamp_min(1.0)
+        cost = diff.mul_(self.cand_valid).sum(-1).div_(self.valid_count)
         g = self.grid_spec
         return cost.view(b, f - 1, g.speed_bins, g.yaw_bins)
 

@@ -105,10 +105,14 @@ def frames_to_tensor(frames: np.ndarray) -> torch.Tensor:
 
 class ConvBackbone(nn.Module):
     """Five stride-2 convolutions (GroupNorm, GELU) and a linear map of the 1/32 feature grid: the
-    flattening keeps where in the image a feature lies, which a planner needs."""
+    flattening keeps where in the image a feature lies, which a planner needs. channels_last: run
+    the convolutions in that memory format (the same sums; on this CPU 1 ms faster per step at
+    batch 1 for the video student's 21 input channels, no faster for one frame's 3)."""
 
-    def __init__(self, in_channels: int, width: int, latent: int, height: int, image_width: int):
+    def __init__(self, in_channels: int, width: int, latent: int, height: int, image_width: int,
+                 channels_last: bool = False):
         super().__init__()
+        self.channels_last = channels_last
         chans = [in_channels, width, int(width * 1.5), width * 2, width * 3, width * 4]
         layers = []
         for i in range(5):
@@ -118,8 +122,12 @@ class ConvBackbone(nn.Module):
         self.conv = nn.Sequential(*layers)
         grid = math.ceil(height / 32) * math.ceil(image_width / 32)
         self.head = nn.Sequential(nn.Flatten(), nn.Linear(chans[-1] * grid, latent), nn.GELU())
+        if channels_last:
+            self.conv.to(memory_format=torch.channels_last)
 
     def forward(self, x):
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
         return self.head(self.conv(x))
 
 
@@ -133,7 +141,8 @@ class _Student(nn.Module):
         self.config = config
         cam = config.camera
         self.backbone = ConvBackbone(self.input_channels(config), config.width, config.latent,
-                                     cam.height_px, cam.width_px)
+                                     cam.height_px, cam.width_px,
+                                     channels_last=config.kind == 'vavam')
         self.register_buffer('scale', torch.tensor(WAYPOINT_SCALE, dtype=torch.float32))
         self.register_buffer('times', torch.tensor(config.times, dtype=torch.float32))
 
