@@ -11,10 +11,10 @@ from opted_sim.render.camera import CameraSpec
 from opted_sim.render.rasterizer import Rasterizer
 from opted_sim.simulator import Simulator
 from opted_student.driver import CameraStudentDriver
-from opted_student.models import build_student, ltf_config, weighted_l1
+from opted_student.models import build_student, ltf_config, vavam_config, weighted_l1
 from opted_teacher.lambda_labeller import Lambda, LogReplayTeacher
 from opted_trainer.opted import (OptedConfig, OptedTrainer, RolloutBuffer, buffer_loss,
-                                 horizon_weights, recovery_targets)
+                                 decoder_loss, horizon_weights, recovery_targets)
 
 
 def _rollout(tag: float, n: int = 3, k: int = 8, latent: int = 4):
@@ -188,3 +188,23 @@ def test_the_scored_label_window_ends_at_the_first_collision():
         assert torch.equal(scored[key], full[key][:end + 1]), key
     with pytest.raises(ValueError, match='label_window'):
         OptedConfig(label_window='sometimes')
+
+
+def test_the_decoder_loss_is_eq3_on_the_plan_the_student_drives_for_vavam_too():
+    """A flow-matching student is fine-tuned on the L1 (metres) of its deterministic plan by
+    default; 'own' keeps its pre-training loss. Hand case: a plan 1 m short on every waypoint."""
+    torch.manual_seed(0)
+    cam = CameraSpec(width_px=64, height_px=32)
+    model = build_student(vavam_config(width=8, latent=16, hidden=32, camera=cam)).eval()
+    latent = torch.randn(3, model.latent_size)
+    command = torch.tensor([0, 1, 2])
+    with torch.no_grad():
+        plan = model.plan(latent, None, None, command)
+        target = plan.clone()
+        target[..., 0] += 1.0
+        w = torch.as_tensor(horizon_weights(model.config.times, 2.0, 2.0), dtype=torch.float32)
+        assert float(decoder_loss(model, OptedConfig())(latent, torch.zeros(3), torch.zeros(3),
+                                                        command, target, w)) == pytest.approx(1.0)
+    assert decoder_loss(model, OptedConfig(decoder_loss='own')) == model.loss
+    with pytest.raises(ValueError, match="decoder_loss: 'l2'"):
+        OptedConfig(decoder_loss='l2')

@@ -197,6 +197,11 @@ class _Student(nn.Module):
         """(B, K, 2) waypoints in metres."""
         return self.plan(self.encode(obs.frames), *measurements_to_tensors(obs))
 
+    def plan_loss(self, latent, speed, accel, command, target, weights=None):
+        """Eq. (3) on the plan the student drives: the weighted L1 (metres) between `plan` and
+        the targets, weights as in `waypoint_weights` (the LTF-like student's `loss`)."""
+        return weighted_l1(self.plan(latent, speed, accel, command), target, weights)
+
 
 def measurements_to_tensors(obs: CameraObservation):
     return (torch.as_tensor(obs.speed, dtype=torch.float32),

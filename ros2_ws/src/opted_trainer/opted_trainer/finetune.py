@@ -27,14 +27,14 @@ from opted_sim.scenes.sources import load_scene_set
 from opted_student.driver import CameraStudentDriver, score_student
 from opted_student.models import load_student, save_student
 from opted_teacher.lambda_labeller import lambda_from_checkpoint
-from opted_trainer.opted import LABEL_WINDOWS, METHODS, OptedConfig, OptedTrainer
+from opted_trainer.opted import DECODER_LOSSES, LABEL_WINDOWS, METHODS, OptedConfig, OptedTrainer
 
 REPO = repo_root()
 DEFAULT_TEACHER = REPO / 'checkpoints' / 'teacher-attention' / 'teacher.pt'
 DEFAULT_STUDENT = REPO / 'checkpoints' / 'student-ltf' / 'student.pt'
 CONFIG_FLAGS = ('method', 'scenes_per_iteration', 'buffer_rollouts', 'epochs',
                 'updates_per_iteration', 'batch', 'lr', 'consumed_s', 'consumed_weight',
-                'label_window', 'seed')
+                'label_window', 'decoder_loss', 'seed')
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -56,7 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument('--' + name.replace('_', '-'), type=type(getattr(defaults, name)),
                        default=getattr(defaults, name), help=f.metadata.get('doc'),
                        **({'choices': METHODS} if name == 'method' else
-                          {'choices': LABEL_WINDOWS} if name == 'label_window' else {}))
+                          {'choices': LABEL_WINDOWS} if name == 'label_window' else
+                          {'choices': DECODER_LOSSES} if name == 'decoder_loss' else {}))
     return p
 
 

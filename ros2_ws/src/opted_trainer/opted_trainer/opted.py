@@ -35,6 +35,7 @@ from opted_student.driver import CameraStudentDriver
 
 
 METHODS = ('opted', 'bc', 'road')
+DECODER_LOSSES = ('plan_l1', 'own')
 LABEL_WINDOWS = ('episode', 'scored')
 
 
@@ -58,11 +59,19 @@ class OptedConfig:
     label_window: str = field(default='episode', metadata={
         'doc': "'episode': every visited state (the paper); 'scored': the states of the scoring "
                "window only, up to the first collision, off-road or corridor exit"})
+    decoder_loss: str = field(default='plan_l1', metadata={
+        'doc': "'plan_l1': Eq. (3), the weighted L1 between the plan the student drives (VaVAM: "
+               "its deterministic flow integration) and the targets, in metres; 'own': the "
+               "student's pre-training loss (VaVAM: flow matching in its standardised units, "
+               'whose scale the pretrain logs set; LTF: the same L1)'})
     seed: int = field(default=0, metadata={'doc': 'scene order and minibatch seed'})
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"OptedConfig.method: '{self.method}' is not one of {METHODS}")
+        if self.decoder_loss not in DECODER_LOSSES:
+            raise ValueError(f"OptedConfig.decoder_loss: '{self.decoder_loss}' is not one of "
+                             f"{DECODER_LOSSES}")
         if self.label_window not in LABEL_WINDOWS:
             raise ValueError(f"OptedConfig.label_window: '{self.label_window}' is not one of "
                              f"{LABEL_WINDOWS}")
@@ -279,7 +288,8 @@ def update(model, optimiser, buffer: RolloutBuffer, config: OptedConfig,
     for _ in range(config.updates_per_iteration):
         b = buffer.sample(config.batch, rng)
         weights = alpha[None] * b['valid'].float()
-        loss = model.loss(b['latent'], b['speed'], b['accel'], b['command'], b['target'], weights)
+        loss = decoder_loss(model, config)(b['latent'], b['speed'], b['accel'], b['command'],
+                                           b['target'], weights)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.decoder_parameters, 1.0)
@@ -301,8 +311,14 @@ def rollouts_loss(model, rollouts: list[dict], config: OptedConfig) -> float:
                                             config.consumed_weight), dtype=torch.float32)
     cat = {f: torch.cat([r[f] for r in rollouts]) for f in RolloutBuffer.FIELDS}
     torch.manual_seed(0)
-    return float(model.loss(cat['latent'], cat['speed'], cat['accel'], cat['command'],
-                            cat['target'], alpha[None] * cat['valid'].float()))
+    return float(decoder_loss(model, config)(cat['latent'], cat['speed'], cat['accel'],
+                                             cat['command'], cat['target'],
+                                             alpha[None] * cat['valid'].float()))
+
+
+def decoder_loss(model, config: OptedConfig):
+    """The loss the decoder updates minimise (`OptedConfig.decoder_loss`)."""
+    return model.plan_loss if config.decoder_loss == 'plan_l1' else model.loss
 
 
 class OptedTrainer:
