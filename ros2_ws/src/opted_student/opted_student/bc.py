@@ -240,11 +240,11 @@ def main(argv=None) -> int:
             bar.write(f"step {step}: ADE@3s pretrain {row['ade_pretrain']:.3f} m "
                       f"(CV {row['cv_pretrain']:.3f}), target {row['ade_target']:.3f} m "
                       f"(CV {row['cv_target']:.3f}){speed}")
-            write_log_row(run / 'log.csv', row)
+            write_log_row(log, row)
             save()
-            plot_curve(run / 'log.csv', run / 'curve.png')
+            plot_curve(log, run / 'curve.png')
         elif step % 10 == 0:
-            write_log_row(run / 'log.csv', row)
+            write_log_row(log, row)
     bar.close()
     print(f'{step} steps; this session {time.perf_counter() - started:.0f} s; '
           f'student: {run / "student.pt"}')

@@ -147,8 +147,13 @@ class GroundOdometry(nn.Module):
     def displacement(self, features: torch.Tensor) -> torch.Tensor:
         """(B, F - 1) s_hat (m) per frame pair, read back from `forward`'s features."""
         g = self.grid_spec
-        per_pair = features.view(features.shape[0], self.frames - 1, -1)
-        return per_pair[..., g.speed_bins + g.yaw_bins] * self.s_max
+        return pair_displacement(features, self.frames - 1, g.speed_bins + g.yaw_bins, self.s_max)
+
+
+def pair_displacement(features: torch.Tensor, pairs: int, s_index: int, s_max: float):
+    """(B, pairs) s_hat (m) per frame pair of `GroundOdometry` features: entry s_index of each
+    pair's block, in units of s_max."""
+    return features.view(features.shape[0], pairs, -1)[..., s_index] * s_max
 
 
 class OdometrySpeedHead(nn.Module):
@@ -161,13 +166,13 @@ class OdometrySpeedHead(nn.Module):
         super().__init__()
         g = odometry.grid_spec
         self.pairs, self.s_index = odometry.frames - 1, g.speed_bins + g.yaw_bins
-        self.mps_per_unit = odometry.s_max / odometry.interval_s
+        self.s_max, self.interval_s = odometry.s_max, odometry.interval_s
         self.net = nn.Sequential(nn.Linear(odometry.features, hidden), nn.GELU(),
                                  nn.Linear(hidden, 1))
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        newest = features.view(features.shape[0], self.pairs, -1)[:, -1, self.s_index]
-        base = newest * self.mps_per_unit
+        newest = pair_displacement(features, self.pairs, self.s_index, self.s_max)[:, -1]
+        base = newest / self.interval_s
         return (base + 10.0 * self.net(features)[:, 0]).clamp_min(0.0)

@@ -320,7 +320,7 @@ class VaVAMStudent(_Student):
         return self.config.latent + (self.odometry.features if self.config.odometry else 0)
 
     def perceive(self, x: torch.Tensor) -> torch.Tensor:
-        latent = self.backbone(self.prepare(x))
+        latent = super().perceive(x)
         if self.config.odometry:
             latent = torch.cat([latent, self.odometry(x)], dim=1)
         return latent
