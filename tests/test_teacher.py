@@ -435,6 +435,64 @@ def test_behaviour_cloning_warm_start_fits_the_logged_actions():
     assert losses[-1] < 0.1 * losses[0]
 
 
+def test_human_regularised_ppo_pulls_the_policy_to_the_logged_actions_and_resumes(tmp_path):
+    from opted_teacher.bc_init import logged_demonstrations
+    torch.set_num_threads(1)
+    bank = pack_scenes([_accelerating_scene(), scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])
+    obs, actions, weights = logged_demonstrations(
+        Simulator(bank, 2, SimConfig(max_agents=4, max_roads=8)), min_speed=1.0)
+    # the accelerating car starts from 0 m/s: its first steering (speed < 1 m/s) is not trusted
+    assert weights[0].tolist() == [1.0, 0.0] and weights[:, 0].all()
+    assert weights[:, 1].sum() > 0.8 * len(weights)
+
+    def trainer(bc_coef):
+        t = PPOTrainer(Simulator(bank, 4, SimConfig(max_agents=4, max_roads=8)),
+                       DenseRouteReward(), PPOConfig(num_envs=4, rollout_steps=16, minibatches=2,
+                                                     seed=3, lr=3e-3, bc_coef=bc_coef,
+                                                     bc_batch=64),
+                       TeacherConfig(width=16, heads=2))
+        if bc_coef:
+            t.set_demonstrations(obs, actions, weights)
+        return t
+
+    def imitation_error(t):
+        with torch.no_grad():
+            return float(((t.model(obs, t.model.initial_state(len(actions)))[0] - actions) ** 2
+                          ).mean())
+    plain, regularised = trainer(0.0), trainer(10.0)
+    start = imitation_error(plain)
+    assert start == pytest.approx(imitation_error(regularised))     # same seed, same network
+    for _ in range(6):
+        plain.train_iteration()
+        stats = regularised.train_iteration()
+    assert stats['bc_loss'] > 0
+    assert imitation_error(regularised) < 0.5 * start
+    assert imitation_error(regularised) < 0.5 * imitation_error(plain)
+    # the demonstrations' minibatches come from the run's rng: a resumed run is the same run
+    straight = trainer(10.0)          # (the two above drew interleaved from torch's global rng)
+    for _ in range(6):
+        straight.train_iteration()
+    interrupted = trainer(10.0)
+    for _ in range(4):
+        interrupted.train_iteration()
+    interrupted.save(tmp_path / 'ckpt.pt')
+    resumed = trainer(10.0)
+    resumed.restore(tmp_path / 'ckpt.pt')
+    for _ in range(2):
+        resumed.train_iteration()
+    for a, b in zip(straight.model.state_dict().values(), resumed.model.state_dict().values()):
+        torch.testing.assert_close(a, b)
+    with pytest.raises(ValueError, match='set_demonstrations'):
+        _without_demonstrations(bank)
+
+
+def _without_demonstrations(bank):
+    t = PPOTrainer(Simulator(bank, 4, SimConfig(max_agents=4, max_roads=8)), DenseRouteReward(),
+                   PPOConfig(num_envs=4, rollout_steps=16, bc_coef=1.0),
+                   TeacherConfig(width=16, heads=2))
+    t.train_iteration()
+
+
 def test_plan_following_teacher_tracks_the_log_through_the_mpc():
     from opted_sim.closed_loop import drive, evaluate
     from opted_teacher.plan_following import PlanFollowingTeacher

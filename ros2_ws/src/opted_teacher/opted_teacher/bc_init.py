@@ -44,6 +44,26 @@ def logged_dataset(sim: Simulator, stride: int = 3, rng: np.random.Generator | N
     return obs, torch.cat(act_parts)
 
 
+def logged_demonstrations(sim: Simulator, stride: int = 1, min_speed: float = 1.0):
+    """(obs, normalised logged actions (M, 2), weights (M, 2)) for human regularisation
+    (`PPOConfig.bc_coef`): the logged states of `logged_dataset`, each action dimension weighted
+    1 where the log can be trusted and 0 where not. An action whose recovery hit the vehicle's
+    bounds (`Simulator.expert_ok` False: a log demanding more than the bicycle allows, mostly
+    heading jitter) weighs 0 in both; the steering of a car slower than `min_speed` m/s, whose
+    heading barely moves and whose recovered steering is noise (on womd:train 10 % of all
+    recovered steering sits at the bound), weighs 0 in steering."""
+    obs_parts, act_parts, weight_parts = [], [], []
+    scale = np.asarray(ACTION_SCALE)
+    for obs, scenes, steps in logged_states(sim, stride):
+        ok = sim.expert_ok[scenes, steps].astype(np.float64)
+        moving = sim.log_ego_state(scenes, steps)[:, 3] >= min_speed
+        obs_parts.append(obs)
+        act_parts.append(torch.from_numpy(sim.expert_actions[scenes, steps] / scale).float())
+        weight_parts.append(torch.from_numpy(np.stack([ok, ok * moving], 1)).float())
+    obs = {k: torch.cat([o[k] for o in obs_parts]) for k in obs_parts[0]}
+    return obs, torch.cat(act_parts), torch.cat(weight_parts)
+
+
 def fit_minibatches(model: torch.nn.Module, obs: dict, targets: torch.Tensor, loss_fn,
                     epochs: int, batch: int = 512, lr: float = 1e-3, seed: int = 0) -> list[float]:
     """Behaviour cloning's loop: the model's input normalisation from `obs`, then Adam over

@@ -63,6 +63,14 @@ class PPOConfig:
                'frozen; the input statistics follow update_normalisation): a '
                'policy started from behaviour cloning has no critic, and advantages from an '
                'untrained one are noise that pulls the policy away (RLFT)'})
+    bc_coef: float = field(default=0.0, metadata={
+        'doc': 'human regularisation (HR-PPO, Cornelisse et al. 2024): weight of a behaviour-'
+               'cloning term added to every minibatch loss, the weighted mean squared error in '
+               "normalised units between the policy mean and the logged actions at logged "
+               'states (`PPOTrainer.set_demonstrations`, `bc_init.logged_demonstrations`). It keeps the policy near what people '
+               'do in states PPO rarely visits or never learns to leave (a teacher that stalls '
+               'in low-speed turns). 0: plain PPO'})
+    bc_batch: int = field(default=512, metadata={'doc': 'logged states per minibatch of bc_coef'})
 
 
 def gae(rewards, values, next_values, episode_end, gamma: float, lam: float):
@@ -144,6 +152,28 @@ class PPOTrainer:
         self.finished_returns: list[float] = []
         self.reset_envs(np.arange(config.num_envs))
         self.state = self.model.initial_state(config.num_envs)
+        self.demonstrations: tuple[dict, torch.Tensor, torch.Tensor] | None = None
+
+    def set_demonstrations(self, obs: dict, actions: torch.Tensor,
+                           weights: torch.Tensor | None = None) -> None:
+        """Logged states (obs dict of tensors), their normalised logged actions (M, 2) and
+        per-dimension weights (M, 2; default 1), e.g. `bc_init.logged_demonstrations`: what the
+        bc_coef term pulls the policy mean towards."""
+        weights = torch.ones_like(actions) if weights is None else weights
+        if len(actions) == 0 or any(len(v) != len(actions) for v in obs.values()) or \
+                weights.shape != actions.shape:
+            raise ValueError('PPOTrainer.set_demonstrations: obs, actions and weights must be '
+                             'non-empty and of one length')
+        self.demonstrations = obs, actions, weights
+
+    def _bc_loss(self) -> torch.Tensor:
+        """The human-regularisation term on `bc_batch` logged states drawn with the run's rng."""
+        obs, actions, weights = self.demonstrations
+        rows = torch.from_numpy(self.rng.integers(0, len(actions), self.config.bc_batch))
+        mean = self.model({k: v[rows] for k, v in obs.items()},
+                          self.model.initial_state(len(rows)))[0]
+        w = weights[rows]
+        return ((mean - actions[rows]) ** 2 * w).sum() / w.sum().clamp_min(1.0)
 
     def _draw(self, count: int) -> np.ndarray:
         return self.rng.integers(0, self.sim.bank.num_scenes, count)
@@ -241,6 +271,11 @@ class PPOTrainer:
             ended = flat(torch.stack(end_buf)).bool()
         stats = {'approx_kl': [], 'clipfrac': [], 'policy_loss': [], 'value_loss': [],
                  'entropy': []}
+        regularise = c.bc_coef > 0
+        if regularise:
+            if self.demonstrations is None:
+                raise ValueError('PPOConfig.bc_coef > 0 needs set_demonstrations first')
+            stats['bc_loss'] = []
         size = steps * n
         units = size // seq
         per_mb = units // c.minibatches
@@ -296,6 +331,11 @@ class PPOTrainer:
                         sums += torch.stack([policy_loss, value_loss,
                                              ((ratio - 1) - log_ratio).sum() / mb,
                                              ((ratio - 1).abs() > c.clip).sum() / mb])
+                if regularise:
+                    bc_loss = self._bc_loss()
+                    if not warming:
+                        (c.bc_coef * bc_loss).backward()
+                    stats['bc_loss'].append(bc_loss.item())
                 if warming:                    # only the value head moves (Adam skips None)
                     for name, param in self.model.named_parameters():
                         if not name.startswith('value.'):

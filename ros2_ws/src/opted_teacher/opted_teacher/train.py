@@ -27,8 +27,8 @@ from opted_teacher.ppo import (PPOConfig, PPOTrainer, keep_freed_memory, truncat
 
 SETTINGS = ('scenes', 'kind', 'reward', 'num_envs', 'rollout_steps', 'max_agents', 'max_roads',
             'width', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed', 'init_from',
-            'bc_init_epochs', 'bptt_steps', 'random_start_s')
-IMPLIED = {'bptt_steps': 1, 'random_start_s': 0.0}   # runs recorded before the settings existed
+            'bc_init_epochs', 'bptt_steps', 'random_start_s', 'bc_coef', 'bc_scenes')
+IMPLIED = {'bptt_steps': 1, 'random_start_s': 0.0, 'bc_coef': 0.0, 'bc_scenes': ''}   # runs recorded before the settings existed
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -59,6 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--bc-init-epochs', type=int, default=0,
                    help='warm start: epochs of behaviour cloning on the logs before PPO '
                         '(a CPU-budget deviation from the paper; 0 = PPO from scratch)')
+    p.add_argument('--bc-coef', type=float, default=0.0,
+                   help='human-regularised PPO: weight of behaviour cloning on the logged actions '
+                        'of --bc-scenes in every minibatch (PPOConfig.bc_coef); 0: plain PPO')
+    p.add_argument('--bc-scenes', default='womd:train',
+                   help='scene set whose logged states and actions --bc-coef regularises towards')
     p.add_argument('--checkpoint-every', type=int, default=10, help='iterations')
     p.add_argument('--threads', type=int, default=2, help='torch threads')
     return p
@@ -88,6 +93,8 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     keep_freed_memory()
     run = args.run_dir
+    if not args.bc_coef:
+        args.bc_scenes = ''            # not used: not pinned either
     settings = {k: getattr(args, k) for k in SETTINGS}
     if not pin_settings(run, settings, 'train-teacher', IMPLIED):
         return 2
@@ -101,8 +108,17 @@ def main(argv=None) -> int:
     trainer = PPOTrainer(sim, reward, PPOConfig(
         num_envs=args.num_envs, rollout_steps=args.rollout_steps, lr=args.lr, epochs=args.epochs,
         minibatches=args.minibatches, entropy_coef=args.entropy_coef, seed=args.seed,
-        bptt_steps=args.bptt_steps, random_start_s=args.random_start_s),
+        bptt_steps=args.bptt_steps, random_start_s=args.random_start_s, bc_coef=args.bc_coef),
         TeacherConfig(kind=args.kind, width=args.width))
+    if args.bc_coef:
+        from opted_teacher.bc_init import logged_demonstrations
+        demo_bank = pack_scenes(load_scene_set(args.bc_scenes), BankConfig(
+            cell_segments=max(args.max_roads, 16)))
+        demos = logged_demonstrations(
+            Simulator(demo_bank, min(args.num_envs, demo_bank.num_scenes), sim_config))
+        trainer.set_demonstrations(*demos)
+        print(f'human regularisation: {len(demos[1]):,} logged states of {args.bc_scenes}, '
+              f'weight {args.bc_coef}')
     checkpoint = run / 'checkpoint.pt'
     if checkpoint.exists():
         trainer.restore(checkpoint)
