@@ -358,3 +358,16 @@ def test_scene_rows_name_the_failure_and_compare_speeds_with_the_log(tmp_path):
     write_scene_csv(tmp_path / 's.csv', rows)
     lines = (tmp_path / 's.csv').read_text().splitlines()
     assert lines[0].startswith('scene,score,outcome') and lines[1].startswith('a,0.3125,slow,50')
+
+
+def test_evaluate_writes_its_tables_under_a_name_with_a_dot(tmp_path, capsys):
+    from opted_trainer.evaluate import main
+    out = tmp_path / 'teacher-hr-0.1-gen'
+    assert main(['--policy', 'log', '--scenes', 'gen:target:2:5', '--out', str(out),
+                 '--per-scene']) == 0
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ['teacher-hr-0.1-gen-scenes.csv', 'teacher-hr-0.1-gen.json',
+                     'teacher-hr-0.1-gen.md'], names
+    import json
+    assert json.loads((tmp_path / 'teacher-hr-0.1-gen.json').read_text())['scenes'] == \
+        'gen:target:2:5'
