@@ -66,10 +66,10 @@ class PPOConfig:
     bc_coef: float = field(default=0.0, metadata={
         'doc': 'human regularisation (HR-PPO, Cornelisse et al. 2024): weight of a behaviour-'
                'cloning term added to every minibatch loss, the weighted mean squared error in '
-               "normalised units between the policy mean and the logged actions at logged "
-               'states (`PPOTrainer.set_demonstrations`, `bc_init.logged_demonstrations`). It keeps the policy near what people '
-               'do in states PPO rarely visits or never learns to leave (a teacher that stalls '
-               'in low-speed turns). 0: plain PPO'})
+               'normalised units between the policy mean and the logged actions at logged '
+               'states (`PPOTrainer.set_demonstrations`, `bc_init.logged_demonstrations`). It '
+               'keeps the policy near what people do in states PPO rarely visits or never '
+               'learns to leave (a teacher that stalls in low-speed turns). 0: plain PPO'})
     bc_batch: int = field(default=512, metadata={'doc': 'logged states per minibatch of bc_coef'})
 
 

@@ -28,7 +28,8 @@ from opted_teacher.ppo import (PPOConfig, PPOTrainer, keep_freed_memory, truncat
 SETTINGS = ('scenes', 'kind', 'reward', 'num_envs', 'rollout_steps', 'max_agents', 'max_roads',
             'width', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed', 'init_from',
             'bc_init_epochs', 'bptt_steps', 'random_start_s', 'bc_coef', 'bc_scenes')
-IMPLIED = {'bptt_steps': 1, 'random_start_s': 0.0, 'bc_coef': 0.0, 'bc_scenes': ''}   # runs recorded before the settings existed
+# the settings of runs recorded before the settings existed
+IMPLIED = {'bptt_steps': 1, 'random_start_s': 0.0, 'bc_coef': 0.0, 'bc_scenes': ''}
 
 
 def build_parser() -> argparse.ArgumentParser:
