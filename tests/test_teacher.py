@@ -215,6 +215,30 @@ def test_random_starts_spread_over_the_log_and_keep_its_last_seconds():
     np.testing.assert_allclose(spread.ego, sim.log_ego_state(spread.scene, spread.start))
 
 
+def test_perturbed_starts_move_a_fraction_of_episodes_sideways_off_the_log():
+    bank = pack_scenes([_accelerating_scene(), scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])
+    trainer = PPOTrainer(Simulator(bank, 256, SimConfig(max_agents=4, max_roads=8)),
+                         DenseRouteReward(), PPOConfig(num_envs=256, seed=1, perturb_fraction=0.5,
+                                                       perturb_lateral_m=2.0,
+                                                       perturb_yaw_rad=0.2),
+                         TeacherConfig(width=16, heads=2))
+    st = trainer.sim.state
+    log = trainer.sim.log_ego_state(st.scene, st.t)
+    offset = st.ego[:, :2] - log[:, :2]
+    moved = np.linalg.norm(offset, axis=1) > 1e-9
+    assert 0.35 < moved.mean() < 0.65
+    # sideways: perpendicular to the logged heading, within the bound; turned within its bound
+    heading = np.stack([np.cos(log[:, 2]), np.sin(log[:, 2])], 1)
+    np.testing.assert_allclose((offset * heading).sum(1), 0.0, atol=1e-9)
+    assert np.abs(offset).max() <= 2.0 + 1e-9 and np.linalg.norm(offset, axis=1).max() > 1.5
+    turn = st.ego[:, 2] - log[:, 2]
+    assert np.abs(turn).max() <= 0.2 + 1e-9 and np.all(turn[~moved] == 0)
+    np.testing.assert_array_equal(st.ego[~moved], log[~moved])
+    # the route and goal count from the perturbed start, and episodes run from there
+    np.testing.assert_array_equal(st.start, st.t)
+    trainer.train_iteration()
+
+
 def test_value_warmup_moves_only_the_value_head_and_fits_it():
     torch.set_num_threads(1)
     bank = pack_scenes([_accelerating_scene(), scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])

@@ -71,6 +71,15 @@ class PPOConfig:
                'keeps the policy near what people do in states PPO rarely visits or never '
                'learns to leave (a teacher that stalls in low-speed turns). 0: plain PPO'})
     bc_batch: int = field(default=512, metadata={'doc': 'logged states per minibatch of bc_coef'})
+    perturb_fraction: float = field(default=0.0, metadata={
+        'doc': 'fraction of new episodes that start off the log: the logged start state moved '
+               'sideways by up to perturb_lateral_m and turned by up to perturb_yaw_rad '
+               '(uniform), the states a student that drifted hands the teacher through Lambda. '
+               'A teacher only ever started on the log learns nothing there (measured: at '
+               'student states over 6 m from the log its labels brake at a median 5 m/s^2). '
+               '0: every episode starts on the log'})
+    perturb_lateral_m: float = field(default=3.0, metadata={'doc': 'm, see perturb_fraction'})
+    perturb_yaw_rad: float = field(default=0.25, metadata={'doc': 'rad, see perturb_fraction'})
 
 
 def gae(rewards, values, next_values, episode_end, gamma: float, lam: float):
@@ -185,11 +194,27 @@ class PPOTrainer:
         c, dt = self.config, self.sim.config.dt
         if c.random_start_s <= 0:
             self.sim.reset(scenes, envs=envs)
+        else:
+            keep = int(round(c.min_episode_s / dt))
+            latest = np.clip(self.sim.bank.num_steps[scenes] - 1 - keep, 0,
+                             int(round(c.random_start_s / dt)))
+            self.sim.reset(scenes, self.rng.integers(0, latest + 1), envs=envs)
+        if c.perturb_fraction > 0:
+            self._perturb_starts(np.asarray(envs, np.int64))
+
+    def _perturb_starts(self, envs: np.ndarray) -> None:
+        """Move a drawn `perturb_fraction` of freshly reset `envs` off their logged start."""
+        c, st = self.config, self.sim.state
+        moved = envs[self.rng.random(len(envs)) < c.perturb_fraction]
+        if not len(moved):
             return
-        keep = int(round(c.min_episode_s / dt))
-        latest = np.clip(self.sim.bank.num_steps[scenes] - 1 - keep, 0,
-                         int(round(c.random_start_s / dt)))
-        self.sim.reset(scenes, self.rng.integers(0, latest + 1), envs=envs)
+        ego = st.ego[moved].copy()
+        side = self.rng.uniform(-c.perturb_lateral_m, c.perturb_lateral_m, len(moved))
+        ego[:, 0] -= side * np.sin(ego[:, 2])
+        ego[:, 1] += side * np.cos(ego[:, 2])
+        ego[:, 2] += self.rng.uniform(-c.perturb_yaw_rad, c.perturb_yaw_rad, len(moved))
+        self.sim.set_ego_state(moved, st.scene[moved].copy(), st.t[moved].copy(), ego,
+                               reset_episode=True)
 
     # ------------------------------------------------------------------------------ rollout
     @torch.no_grad()

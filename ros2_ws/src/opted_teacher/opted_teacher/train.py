@@ -27,9 +27,11 @@ from opted_teacher.ppo import (PPOConfig, PPOTrainer, keep_freed_memory, truncat
 
 SETTINGS = ('scenes', 'kind', 'reward', 'num_envs', 'rollout_steps', 'max_agents', 'max_roads',
             'width', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed', 'init_from',
-            'bc_init_epochs', 'bptt_steps', 'random_start_s', 'bc_coef', 'bc_scenes')
+            'bc_init_epochs', 'bptt_steps', 'random_start_s', 'bc_coef', 'bc_scenes',
+            'perturb_fraction', 'perturb_lateral_m', 'perturb_yaw_rad')
 # the settings of runs recorded before the settings existed
-IMPLIED = {'bptt_steps': 1, 'random_start_s': 0.0, 'bc_coef': 0.0, 'bc_scenes': ''}
+IMPLIED = {'bptt_steps': 1, 'random_start_s': 0.0, 'bc_coef': 0.0, 'bc_scenes': '',
+           'perturb_fraction': 0.0, 'perturb_lateral_m': 3.0, 'perturb_yaw_rad': 0.25}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -65,6 +67,12 @@ def build_parser() -> argparse.ArgumentParser:
                         'of --bc-scenes in every minibatch (PPOConfig.bc_coef); 0: plain PPO')
     p.add_argument('--bc-scenes', default='womd:train',
                    help='scene set whose logged states and actions --bc-coef regularises towards')
+    p.add_argument('--perturb-fraction', type=float, default=0.0,
+                   help='fraction of episodes started off the log (PPOConfig.perturb_fraction)')
+    p.add_argument('--perturb-lateral-m', type=float, default=3.0,
+                   help='m, largest sideways move of a perturbed start')
+    p.add_argument('--perturb-yaw-rad', type=float, default=0.25,
+                   help='rad, largest turn of a perturbed start')
     p.add_argument('--checkpoint-every', type=int, default=10, help='iterations')
     p.add_argument('--threads', type=int, default=2, help='torch threads')
     return p
@@ -109,7 +117,9 @@ def main(argv=None) -> int:
     trainer = PPOTrainer(sim, reward, PPOConfig(
         num_envs=args.num_envs, rollout_steps=args.rollout_steps, lr=args.lr, epochs=args.epochs,
         minibatches=args.minibatches, entropy_coef=args.entropy_coef, seed=args.seed,
-        bptt_steps=args.bptt_steps, random_start_s=args.random_start_s, bc_coef=args.bc_coef),
+        bptt_steps=args.bptt_steps, random_start_s=args.random_start_s, bc_coef=args.bc_coef,
+        perturb_fraction=args.perturb_fraction, perturb_lateral_m=args.perturb_lateral_m,
+        perturb_yaw_rad=args.perturb_yaw_rad),
         TeacherConfig(kind=args.kind, width=args.width))
     if args.bc_coef:
         from opted_teacher.bc_init import logged_demonstrations
