@@ -75,6 +75,7 @@ def evaluate_student(model, renderer, eval_spec: str, pretrain_spec: str) -> dic
 
 
 def table1(argv=None) -> int:
+    from opted_trainer.opted import LABEL_WINDOWS
     p = argparse.ArgumentParser(prog='opted experiment table1', description='Table I analogue')
     p.add_argument('--students', default='ltf,vavam')
     p.add_argument('--methods', default=','.join(METHODS))
@@ -86,6 +87,8 @@ def table1(argv=None) -> int:
     p.add_argument('--epochs', type=int, default=8, help='passes over the fine-tuning scenes')
     p.add_argument('--scenes-per-iteration', type=int, default=28)
     p.add_argument('--updates-per-iteration', type=int, default=40)
+    p.add_argument('--label-window', choices=LABEL_WINDOWS, default='episode',
+                   help="OptedConfig.label_window of the fine-tunes (BC ignores it)")
     p.add_argument('--out', default='table1', help='results/<out>.md and .json')
     p.add_argument('--finished-only', action='store_true',
                    help='tabulate the runs that have finished, train nothing (rows name their '
@@ -120,7 +123,8 @@ def table1(argv=None) -> int:
                         '--scenes', args.scenes, '--method', method, '--seed', str(seed),
                         '--epochs', str(args.epochs),
                         '--scenes-per-iteration', str(args.scenes_per_iteration),
-                        '--updates-per-iteration', str(args.updates_per_iteration)])
+                        '--updates-per-iteration', str(args.updates_per_iteration),
+                        '--label-window', args.label_window])
                     if code:
                         return code
                     model, _ = load_student(run / 'student.pt')
@@ -150,7 +154,7 @@ def table1(argv=None) -> int:
               f'Command: `{command.strip()}`  \nCommit: {_commit()}  \nWall time of this '
               f'invocation: {wall:.0f} s (2 CPU cores; finished runs are reused)  \n'
               f'Fine-tuning: {args.scenes}, {args.epochs} epochs, {args.scenes_per_iteration} '
-              f'episodes per iteration; mean ± std over {args.seeds} training seeds (base: one '
+              f'episodes per iteration, labels of the {args.label_window} window; mean ± std over {args.seeds} training seeds (base: one '
               f'deterministic evaluation).\n\n')
     (REPO / 'results').mkdir(exist_ok=True)
     write_text_atomic(REPO / 'results' / f'{args.out}.md', header + table)
