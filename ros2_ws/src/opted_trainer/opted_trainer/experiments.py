@@ -154,8 +154,8 @@ def table1(argv=None) -> int:
               f'Command: `{command.strip()}`  \nCommit: {_commit()}  \nWall time of this '
               f'invocation: {wall:.0f} s (2 CPU cores; finished runs are reused)  \n'
               f'Fine-tuning: {args.scenes}, {args.epochs} epochs, {args.scenes_per_iteration} '
-              f'episodes per iteration, labels of the {args.label_window} window; mean ± std over {args.seeds} training seeds (base: one '
-              f'deterministic evaluation).\n\n')
+              f'episodes per iteration, labels of the {args.label_window} window; mean ± std '
+              f'over {args.seeds} training seeds (base: one deterministic evaluation).\n\n')
     (REPO / 'results').mkdir(exist_ok=True)
     write_text_atomic(REPO / 'results' / f'{args.out}.md', header + table)
     metrics.write_json(REPO / 'results' / f'{args.out}.json',
