@@ -34,19 +34,15 @@ def logged_states(sim: Simulator, stride: int = 3):
 
 
 def logged_dataset(sim: Simulator, stride: int = 3, rng: np.random.Generator | None = None):
-    """(obs dict of tensors, normalised expert actions (M, 2)) at logged states of every scene."""
-    obs_parts, act_parts = [], []
-    scale = np.asarray(ACTION_SCALE)
-    for obs, scenes, steps in logged_states(sim, stride):
-        obs_parts.append(obs)
-        act_parts.append(torch.from_numpy(sim.expert_actions[scenes, steps] / scale).float())
-    obs = {k: torch.cat([o[k] for o in obs_parts]) for k in obs_parts[0]}
-    return obs, torch.cat(act_parts)
+    """(obs dict of tensors, normalised expert actions (M, 2)) at logged states of every scene
+    (`logged_demonstrations` without its trust weights)."""
+    obs, actions, _ = logged_demonstrations(sim, stride)
+    return obs, actions
 
 
 def logged_demonstrations(sim: Simulator, stride: int = 1, min_speed: float = 1.0):
     """(obs, normalised logged actions (M, 2), weights (M, 2)) for human regularisation
-    (`PPOConfig.bc_coef`): the logged states of `logged_dataset`, each action dimension weighted
+    (`PPOConfig.bc_coef`): the logged states of every `stride`-th step, each action dimension weighted
     1 where the log can be trusted and 0 where not. An action whose recovery hit the vehicle's
     bounds (`Simulator.expert_ok` False: a log demanding more than the bicycle allows, mostly
     heading jitter) weighs 0 in both; the steering of a car slower than `min_speed` m/s, whose

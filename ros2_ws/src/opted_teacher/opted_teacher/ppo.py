@@ -357,7 +357,8 @@ class PPOTrainer:
                                              ((ratio - 1) - log_ratio).sum() / mb,
                                              ((ratio - 1).abs() > c.clip).sum() / mb])
                 if regularise:
-                    bc_loss = self._bc_loss()
+                    with torch.set_grad_enabled(not warming):    # a warm-up only logs it
+                        bc_loss = self._bc_loss()
                     if not warming:
                         (c.bc_coef * bc_loss).backward()
                     stats['bc_loss'].append(bc_loss.item())

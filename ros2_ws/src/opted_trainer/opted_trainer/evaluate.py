@@ -86,11 +86,10 @@ def main(argv=None) -> int:
     print(table)
     if args.out:
         # <out>.json, appended: with_suffix would cut a name with a dot ('teacher-hr-0.1-...')
-        stem = args.out.parent / args.out.name
-        metrics.write_json(Path(f'{stem}.json'), {'policy': name, 'scenes': args.scenes,
-                                                 'metrics': result})
-        metrics.write_text_atomic(Path(f'{stem}.md'), table)
-        print(f'wrote {stem}.json and .md')
+        metrics.write_json(Path(f'{args.out}.json'), {'policy': name, 'scenes': args.scenes,
+                                                     'metrics': result})
+        metrics.write_text_atomic(Path(f'{args.out}.md'), table)
+        print(f'wrote {args.out}.json and .md')
     if args.per_scene:
         rows = metrics.scene_rows(driven.batch, metrics.evaluate_scenes(driven.batch),
                                   bank.scene_ids, sim_config.dt)
