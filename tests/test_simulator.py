@@ -127,6 +127,28 @@ def test_goal_is_the_end_of_a_short_log_and_resampled_on_long_ones():
     assert short.measurements.goal_reached[0] and not short.measurements.goal_first[0]
 
 
+def test_goal_beyond_the_end_moves_only_the_last_goal():
+    """SimConfig.goal_beyond_end_m: the goal at the log's end (90, 0), heading 0, moves on by that
+    many metres; the intermediate goals of a long log stay on the log."""
+    from opted_sim.kernels import POS_SCALE
+    moved = Simulator(pack_scenes([scene_with([])]), 1, SimConfig(goal_beyond_end_m=30.0))
+    m = place(moved, 89.0, 0.0, step=0)
+    rear_x = 89.0 - PARAMS.rear_axle_offset
+    assert moved.obs.ego[0, 0] * POS_SCALE == pytest.approx(120.0 - rear_x, abs=1e-3)
+    assert moved.obs.ego[0, 1] * POS_SCALE == pytest.approx(0.0, abs=1e-3)
+    assert not m.goal_reached[0]                      # the end of the log is passed by, not a stop
+    plain = sim_for()
+    place(plain, 89.0, 0.0, step=0)
+    assert plain.obs.ego[0, 0] * POS_SCALE == pytest.approx(90.0 - rear_x, abs=1e-3)
+    long_moved = Simulator(pack_scenes([scene_with([], steps=201)]), 1,
+                           SimConfig(goal_beyond_end_m=30.0))
+    long_plain = sim_for(steps=201)
+    for sim in (long_moved, long_plain):
+        place(sim, 0.0, 0.0, speed=10.0, step=0)
+    assert long_moved.state.goal_step[0] == 40
+    np.testing.assert_allclose(long_moved.obs.ego, long_plain.obs.ego)
+
+
 def test_observation_is_egocentric_and_masked():
     sim = sim_for([(30.0, 5.0, np.pi / 2, 4.0, 2.0), (200.0, 0.0, 0.0, 4.0, 2.0)])
     place(sim, 10.0, 0.0, yaw=np.pi / 2, speed=5.0)

@@ -546,3 +546,26 @@ def test_a_resumed_run_drops_the_log_rows_after_its_checkpoint(tmp_path):
     write_log_row(log, {'approx_kl': 0.04, 'iteration': 4, 'env_steps': 400})   # resumed
     assert [line.split(',')[1] for line in log.read_text().splitlines()[1:]] == ['1', '2', '3', '4']
     assert truncate_log(log, 10) == 0 and truncate_log(tmp_path / 'none.csv', 1) == 0
+
+
+def test_a_teacher_trained_with_its_goal_past_the_log_end_labels_with_it(tmp_path):
+    """train-teacher --goal-beyond-end-m is recorded in the checkpoint; Lambda and evaluate drive
+    the teacher with it, and an explicit value overrides it."""
+    from opted_sim.bank import pack_scenes
+    from opted_sim.scenes.sources import load_scene_set
+    from opted_teacher import train
+    from opted_teacher.lambda_labeller import lambda_from_checkpoint, teacher_sim_config
+    from opted_teacher.policy import load_teacher
+    run = tmp_path / 'run'
+    assert train.main(['--run-dir', str(run), '--scenes', 'gen:target:2', '--iterations', '1',
+                       '--num-envs', '4', '--rollout-steps', '4', '--threads', '1',
+                       '--goal-beyond-end-m', '25']) == 0
+    _, payload = load_teacher(run / 'teacher.pt')
+    assert teacher_sim_config(payload).goal_beyond_end_m == 25.0
+    bank = pack_scenes(load_scene_set('gen:target:2'))
+    assert lambda_from_checkpoint(run / 'teacher.pt', bank).base.config.goal_beyond_end_m == 25.0
+    assert lambda_from_checkpoint(run / 'teacher.pt', bank, goal_beyond_end_m=0.0
+                                  ).base.config.goal_beyond_end_m == 0.0
+    # a resumed run with another goal is refused (the setting is pinned)
+    assert train.main(['--run-dir', str(run), '--scenes', 'gen:target:2', '--iterations', '2',
+                       '--num-envs', '4', '--rollout-steps', '4', '--threads', '1']) == 2

@@ -51,6 +51,10 @@ class SimConfig:
                'ahead, resampled this often (paper: 4 s on 20 s scenes)'})
     long_scene_s: float = field(default=9.1, metadata={
         'doc': 's, scenes up to this long have one route goal: the end of the log'})
+    goal_beyond_end_m: float = field(default=0.0, metadata={
+        'doc': 'm, a route goal at the end of the log is placed this far past it along the '
+               "log's last heading (0: at the end). The end of a recording is no place to stop, "
+               'and a camera student cannot see where it is: Lambda uses this for its labels'})
     warmup_steps: int = field(default=0, metadata={
         'doc': 'steps after reset during which the ego follows its log (AlpaSim: 17)'})
     route_window: int = field(default=8, metadata={
@@ -277,7 +281,17 @@ class Simulator:
                 c.dt, v.wheelbase, v.min_accel, v.max_accel, v.max_steer, v.max_speed,
                 v.rear_axle_offset, c.ego_shrink, c.agent_box_scale, c.collision_radius_m,
                 c.lane_half_width_m, c.route_max_distance_m, c.goal_radius_m, self.resample_steps,
-                c.warmup_steps, c.agent_radius_m, c.route_window)
+                c.warmup_steps, c.agent_radius_m, c.route_window, c.goal_beyond_end_m)
+
+
+@numba.njit(cache=True)
+def _goal_xy(agent_xy, agent_yaw, j_ego, g, last, beyond):
+    """The route goal: the logged ego centre at step g; the log's last one moved `beyond` m on."""
+    gx, gy = agent_xy[j_ego, g, 0], agent_xy[j_ego, g, 1]
+    if g == last and beyond > 0.0:
+        gx += beyond * np.cos(agent_yaw[j_ego, g])
+        gy += beyond * np.sin(agent_yaw[j_ego, g])
+    return gx, gy
 
 
 @numba.njit(cache=True)
@@ -294,7 +308,8 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scr
                      o_ego, o_agents, o_agent_mask, o_roads, o_road_type, o_road_mask,
                      dt, wheelbase, min_a, max_a, max_steer, max_v, rear_offset, ego_shrink,
                      agent_scale, collision_radius, lane_half_width, route_max_distance,
-                     goal_radius, resample_steps, warmup_steps, agent_radius, route_window):
+                     goal_radius, resample_steps, warmup_steps, agent_radius, route_window,
+                     goal_beyond):
     sc, t = scene[i], tt[i]
     j_ego = ego_agent[sc]
     x, y, yaw = ego[i, 0], ego[i, 1], ego[i, 2]
@@ -334,7 +349,7 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scr
 
     last = num_steps[sc] - 1
     g = goal_step[i]
-    gx, gy = agent_xy[j_ego, g, 0], agent_xy[j_ego, g, 1]
+    gx, gy = _goal_xy(agent_xy, agent_yaw, j_ego, g, last, goal_beyond)
     reached = (gx - cx) ** 2 + (gy - cy) ** 2 <= goal_radius * goal_radius
     m_goal_reached[i] = reached
     m_goal_first[i] = reached and not goal_hit[i]
@@ -344,8 +359,7 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scr
         if new_goal != goal_step[i]:
             goal_hit[i] = False
         goal_step[i] = new_goal
-        g = goal_step[i]
-        gx, gy = agent_xy[j_ego, g, 0], agent_xy[j_ego, g, 1]
+        gx, gy = _goal_xy(agent_xy, agent_yaw, j_ego, goal_step[i], last, goal_beyond)
 
     K.write_observation(o_ego[i], o_agents[i], o_agent_mask[i], o_roads[i], o_road_type[i],
                         o_road_mask[i], segs, count, seg_feat, light_states, agent_frame,
@@ -382,7 +396,7 @@ def _step_kernel(actions, polys, segs, segd, scratch_d, scratch_j, *args):
      o_ego, o_agents, o_agent_mask, o_roads, o_road_type, o_road_mask,
      dt, wheelbase, min_a, max_a, max_steer, max_v, rear_offset, ego_shrink, agent_scale,
      collision_radius, lane_half_width, route_max_distance, goal_radius, resample_steps,
-     warmup_steps, agent_radius, route_window) = args
+     warmup_steps, agent_radius, route_window, goal_beyond) = args
     nxt = np.zeros(6)
     for i in range(actions.shape[0]):
         sc, t = scene[i], tt[i]

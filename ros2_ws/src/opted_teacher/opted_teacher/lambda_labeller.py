@@ -10,6 +10,8 @@ physical units (acceleration m/s^2, steering rad), read from the simulator's cur
 """
 from __future__ import annotations
 
+import dataclasses
+
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -260,13 +262,18 @@ def teacher_sim_config(payload: dict, max_agents: int = 63, max_roads: int = 200
     defaults stand where the checkpoint does not record them."""
     sim = payload.get('sim_config', {})
     return SimConfig(max_agents=int(sim.get('max_agents', max_agents)),
-                     max_roads=int(sim.get('max_roads', max_roads)))
+                     max_roads=int(sim.get('max_roads', max_roads)),
+                     goal_beyond_end_m=float(sim.get('goal_beyond_end_m', 0.0)))
 
 
-def lambda_from_checkpoint(path, bank, horizon_steps: int = 40) -> Lambda:
+def lambda_from_checkpoint(path, bank, horizon_steps: int = 40,
+                           goal_beyond_end_m: float | None = None) -> Lambda:
     """Lambda over `bank` with the frozen teacher of a checkpoint, in the simulator settings it
-    was trained with."""
+    was trained with; `goal_beyond_end_m` (not None) overrides where its route goal at the log's
+    end lies (SimConfig.goal_beyond_end_m)."""
     from opted_teacher.policy import load_teacher
     model, payload = load_teacher(path)
-    return Lambda(Simulator(bank, 1, teacher_sim_config(payload)), TorchTeacher(model),
-                  horizon_steps)
+    config = teacher_sim_config(payload)
+    if goal_beyond_end_m is not None:
+        config = dataclasses.replace(config, goal_beyond_end_m=goal_beyond_end_m)
+    return Lambda(Simulator(bank, 1, config), TorchTeacher(model), horizon_steps)

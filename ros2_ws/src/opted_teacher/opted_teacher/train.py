@@ -28,10 +28,11 @@ from opted_teacher.ppo import (PPOConfig, PPOTrainer, keep_freed_memory, truncat
 SETTINGS = ('scenes', 'kind', 'reward', 'num_envs', 'rollout_steps', 'max_agents', 'max_roads',
             'width', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed', 'init_from',
             'bc_init_epochs', 'bptt_steps', 'random_start_s', 'bc_coef', 'bc_scenes',
-            'perturb_fraction', 'perturb_lateral_m', 'perturb_yaw_rad')
+            'perturb_fraction', 'perturb_lateral_m', 'perturb_yaw_rad', 'goal_beyond_end_m')
 # the settings of runs recorded before the settings existed
 IMPLIED = {'bptt_steps': 1, 'random_start_s': 0.0, 'bc_coef': 0.0, 'bc_scenes': '',
-           'perturb_fraction': 0.0, 'perturb_lateral_m': 3.0, 'perturb_yaw_rad': 0.25}
+           'perturb_fraction': 0.0, 'perturb_lateral_m': 3.0, 'perturb_yaw_rad': 0.25,
+           'goal_beyond_end_m': 0.0}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -73,6 +74,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help='m, largest sideways move of a perturbed start')
     p.add_argument('--perturb-yaw-rad', type=float, default=0.25,
                    help='rad, largest turn of a perturbed start')
+    p.add_argument('--goal-beyond-end-m', type=float, default=0.0,
+                   help="SimConfig.goal_beyond_end_m: a route goal at the log's end moved this "
+                        'far past it, so the goal no longer says where the human stopped and '
+                        'the teacher has no place to park (recorded in the checkpoint; Lambda '
+                        'and evaluate use it)')
     p.add_argument('--checkpoint-every', type=int, default=10, help='iterations')
     p.add_argument('--threads', type=int, default=2, help='torch threads')
     return p
@@ -111,7 +117,8 @@ def main(argv=None) -> int:
     scenes = load_scene_set(args.scenes, progress=True)
     # Cell lists only as long as the observation needs: memory scales with them.
     bank = pack_scenes(scenes, BankConfig(cell_segments=max(args.max_roads, 16)))
-    sim_config = SimConfig(max_agents=args.max_agents, max_roads=args.max_roads)
+    sim_config = SimConfig(max_agents=args.max_agents, max_roads=args.max_roads,
+                           goal_beyond_end_m=args.goal_beyond_end_m)
     sim = Simulator(bank, args.num_envs, sim_config)
     reward = DenseRouteReward() if args.reward == 'dense' else SparseGoalReward()
     trainer = PPOTrainer(sim, reward, PPOConfig(
@@ -150,7 +157,8 @@ def main(argv=None) -> int:
               + ', '.join(f'{x:.4f}' for x in losses))
         del obs, actions
         trainer.reset_envs(np.arange(args.num_envs))
-    extra = {'sim_config': {'max_agents': args.max_agents, 'max_roads': args.max_roads},
+    extra = {'sim_config': {'max_agents': args.max_agents, 'max_roads': args.max_roads,
+                            'goal_beyond_end_m': args.goal_beyond_end_m},
              'trained_on': args.scenes, 'reward': args.reward}
     from tqdm import tqdm
     bar = tqdm(total=args.iterations, initial=trainer.iteration, unit='it', desc='ppo')

@@ -89,6 +89,9 @@ def table1(argv=None) -> int:
     p.add_argument('--updates-per-iteration', type=int, default=40)
     p.add_argument('--label-window', choices=LABEL_WINDOWS, default='episode',
                    help="OptedConfig.label_window of the fine-tunes (BC ignores it)")
+    p.add_argument('--label-goal-beyond-m', type=float, default=0.0,
+                   help="OptedConfig.label_goal_beyond_m of the OPTED fine-tunes: Lambda's goal "
+                        "at the log's end moved this far past it (0: at the end)")
     p.add_argument('--out', default='table1', help='results/<out>.md and .json')
     p.add_argument('--finished-only', action='store_true',
                    help='tabulate the runs that have finished, train nothing (rows name their '
@@ -124,7 +127,8 @@ def table1(argv=None) -> int:
                         '--epochs', str(args.epochs),
                         '--scenes-per-iteration', str(args.scenes_per_iteration),
                         '--updates-per-iteration', str(args.updates_per_iteration),
-                        '--label-window', args.label_window])
+                        '--label-window', args.label_window,
+                        '--label-goal-beyond-m', str(args.label_goal_beyond_m)])
                     if code:
                         return code
                     model, _ = load_student(run / 'student.pt')
@@ -150,11 +154,14 @@ def table1(argv=None) -> int:
     wall = time.perf_counter() - started
     command = 'scripts/opted experiment table1 ' + ' '.join(argv if argv is not None
                                                               else sys.argv[2:])
+    goal = (f", Lambda's goal {args.label_goal_beyond_m:g} m past the log's end"
+            if args.label_goal_beyond_m else '')
     header = (f'# Table I analogue: camera students on held-out real scenes ({args.eval_scenes})\n\n'
               f'Command: `{command.strip()}`  \nCommit: {_commit()}  \nWall time of this '
               f'invocation: {wall:.0f} s (2 CPU cores; finished runs are reused)  \n'
               f'Fine-tuning: {args.scenes}, {args.epochs} epochs, {args.scenes_per_iteration} '
-              f'episodes per iteration, labels of the {args.label_window} window; mean ± std '
+              f'episodes per iteration, labels of the {args.label_window} window'
+              f'{goal}; mean ± std '
               f'over {args.seeds} training seeds (base: one deterministic evaluation).\n\n')
     (REPO / 'results').mkdir(exist_ok=True)
     write_text_atomic(REPO / 'results' / f'{args.out}.md', header + table)

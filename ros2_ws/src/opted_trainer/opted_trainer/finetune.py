@@ -34,7 +34,7 @@ DEFAULT_TEACHER = REPO / 'checkpoints' / 'teacher-attention' / 'teacher.pt'
 DEFAULT_STUDENT = REPO / 'checkpoints' / 'student-ltf' / 'student.pt'
 CONFIG_FLAGS = ('method', 'scenes_per_iteration', 'buffer_rollouts', 'epochs',
                 'updates_per_iteration', 'batch', 'lr', 'consumed_s', 'consumed_weight',
-                'label_window', 'decoder_loss', 'seed')
+                'label_window', 'label_goal_beyond_m', 'decoder_loss', 'seed')
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -100,7 +100,8 @@ def main(argv=None) -> int:
     eval_scenes = load_scene_set(args.eval_scenes) if args.eval_scenes else []
     renderer = Rasterizer(scenes + eval_scenes)
     bank = pack_scenes(scenes, BankConfig())
-    labeller = lambda_from_checkpoint(args.teacher, bank, config.label_horizon_steps) \
+    labeller = lambda_from_checkpoint(args.teacher, bank, config.label_horizon_steps,
+                                      goal_beyond_end_m=config.label_goal_beyond_m or None) \
         if config.method == 'opted' else None
     mpc = MPCConfig(friction_circle=args.friction_circle)
     trainer = OptedTrainer(model, CameraStudentDriver(model, renderer, mpc), labeller, bank,

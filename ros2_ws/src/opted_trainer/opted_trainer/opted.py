@@ -59,6 +59,11 @@ class OptedConfig:
     label_window: str = field(default='episode', metadata={
         'doc': "'episode': every visited state (the paper); 'scored': the states of the scoring "
                "window only, up to the first collision, off-road or corridor exit"})
+    label_goal_beyond_m: float = field(default=0.0, metadata={
+        'doc': "m, Lambda's route goal at the end of the log is placed this far past it "
+               "(SimConfig.goal_beyond_end_m; 0: where the teacher's checkpoint has it). On "
+               "scenes with one goal, the log's end, a teacher trained with it there slows down "
+               'to park on it, which a camera student cannot see'})
     decoder_loss: str = field(default='plan_l1', metadata={
         'doc': "'plan_l1': Eq. (3), the weighted L1 between the plan the student drives (VaVAM: "
                "its deterministic flow integration) and the targets, in metres; 'own': the "

@@ -311,7 +311,8 @@ class DrivingGraph:
             if trainer.method == 'opted':
                 if teacher is None:
                     raise ValueError("the 'opted' trainer needs a teacher (its label service)")
-                self.teacher = self._label_server(teacher, context, given)
+                self.teacher = self._label_server(teacher, context, given,
+                                                  trainer.label_goal_beyond_m)
                 self.nodes.append(self.teacher)
             inputs = [(f'/trainer/input/{group_topic(g, t)}', in_group(g, source))
                       for g in groups for t, source in TRAINER_INPUTS.items()]
@@ -343,18 +344,19 @@ class DrivingGraph:
             self.executor.add_node(node)
 
     @staticmethod
-    def teacher_labeller(teacher: str | Path, bank):
-        """Lambda with a teacher checkpoint over `bank`, as the Labeller of the label service."""
+    def teacher_labeller(teacher: str | Path, bank, goal_beyond_end_m: float = 0.0):
+        """Lambda with a teacher checkpoint over `bank`, as the Labeller of the label service
+        (`goal_beyond_end_m`: OptedConfig.label_goal_beyond_m)."""
         from opted_teacher.lambda_labeller import TeacherLabeller, lambda_from_checkpoint
-        return TeacherLabeller(lambda_from_checkpoint(teacher, bank, 40))
+        return TeacherLabeller(lambda_from_checkpoint(teacher, bank, 40, goal_beyond_end_m or None))
 
-    def _label_server(self, teacher, context, scenes):
+    def _label_server(self, teacher, context, scenes, goal_beyond_end_m: float = 0.0):
         """The teacher's label service over every scene the graph may drive."""
         from opted_sim.bank import pack_scenes
         from opted_teacher.ros.label_server import LabelServer
         if isinstance(teacher, (str, Path)):
             unique = list({s.scene_id: s for s in scenes}.values())
-            teacher = self.teacher_labeller(teacher, pack_scenes(unique))
+            teacher = self.teacher_labeller(teacher, pack_scenes(unique), goal_beyond_end_m)
         self.labeller = teacher
         return LabelServer(teacher, context=context)
 
@@ -715,7 +717,7 @@ def main(argv=None) -> int:
 # --scenes-per-iteration 1, over-fitted the first episodes: womd:train:16 went 60.2 % -> 34.3 %).
 TRAIN_FLAGS = ('scenes_per_iteration', 'buffer_rollouts', 'epochs', 'updates_per_iteration',
                'batch', 'lr', 'consumed_s', 'consumed_weight', 'road_threshold_m',
-               'road_blend_s', 'seed')
+               'road_blend_s', 'label_goal_beyond_m', 'seed')
 GRAPH_DEFAULTS: dict = {}
 
 
