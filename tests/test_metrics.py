@@ -371,3 +371,15 @@ def test_evaluate_writes_its_tables_under_a_name_with_a_dot(tmp_path, capsys):
     import json
     assert json.loads((tmp_path / 'teacher-hr-0.1-gen.json').read_text())['scenes'] == \
         'gen:target:2:5'
+
+
+def test_evaluate_drops_the_corridor_condition_on_request(tmp_path):
+    """--corridor-m inf (the paper's WOMD figures) is recorded with the metrics it produced."""
+    from opted_sim.metrics import read_json
+    from opted_trainer.evaluate import main
+    out = tmp_path / 'log'
+    assert main(['--policy', 'log', '--scenes', 'gen:target:2:5', '--out', str(out),
+                 '--corridor-m', 'inf']) == 0
+    payload = read_json(tmp_path / 'log.json')
+    assert payload['corridor_m'] == float('inf')
+    assert payload['metrics']['corridor_exit_rate'] == 0.0

@@ -52,6 +52,9 @@ def main(argv=None) -> int:
     parser.add_argument('--friction-circle', action='store_true', help='MPC friction circle')
     parser.add_argument('--checkpoint', help='teacher or student checkpoint (.pt)')
     parser.add_argument('--scenes', default='womd:test', help='scene set (see scenes/sources.py)')
+    parser.add_argument('--corridor-m', type=float, default=metrics.MetricsConfig().corridor_m,
+                        help="MetricsConfig.corridor_m: m from the logged path that fails a scene; "
+                             "inf drops the corridor condition, as the paper's WOMD figures do")
     parser.add_argument('--name', default=None, help='row name in the table')
     parser.add_argument('--out', type=Path, default=None, help='write <out>.json and <out>.md')
     parser.add_argument('--per-scene', action='store_true',
@@ -77,7 +80,8 @@ def main(argv=None) -> int:
                                       MPCConfig(friction_circle=args.friction_circle))
     start = time.perf_counter()
     driven = drive(bank, policy, sim_config)
-    result = evaluate(driven)
+    config = metrics.MetricsConfig(corridor_m=args.corridor_m)
+    result = evaluate(driven, config)
     result['wall_s'] = time.perf_counter() - start
     name = args.name or (Path(args.checkpoint).stem if args.checkpoint else args.policy)
     table = metrics.markdown_table({name: {k: {'mean': v} for k, v in result.items()
@@ -87,11 +91,12 @@ def main(argv=None) -> int:
     if args.out:
         # <out>.json, appended: with_suffix would cut a name with a dot ('teacher-hr-0.1-...')
         metrics.write_json(Path(f'{args.out}.json'), {'policy': name, 'scenes': args.scenes,
+                                                     'corridor_m': args.corridor_m,
                                                      'metrics': result})
         metrics.write_text_atomic(Path(f'{args.out}.md'), table)
         print(f'wrote {args.out}.json and .md')
     if args.per_scene:
-        rows = metrics.scene_rows(driven.batch, metrics.evaluate_scenes(driven.batch),
+        rows = metrics.scene_rows(driven.batch, metrics.evaluate_scenes(driven.batch, config),
                                   bank.scene_ids, sim_config.dt)
         path = args.out.parent / f'{args.out.name}-scenes.csv'
         metrics.write_scene_csv(path, rows)
