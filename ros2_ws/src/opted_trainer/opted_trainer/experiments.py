@@ -15,6 +15,7 @@ resume when the command is re-run.
 - sample-efficiency: scene score against closed-loop episodes for OPTED and RLFT.
 - teacher: the teacher's labels driven through Lambda + MPC against its native actions.
 - controller: the VaVAM-like student before and after OPTED, with and without the friction circle.
+- labels: what Lambda tells a student at the states it visits, by distance to the route goal.
 """
 from __future__ import annotations
 
@@ -89,6 +90,8 @@ def table1(argv=None) -> int:
     p.add_argument('--updates-per-iteration', type=int, default=40)
     p.add_argument('--label-window', choices=LABEL_WINDOWS, default='episode',
                    help="OptedConfig.label_window of the fine-tunes (BC ignores it)")
+    p.add_argument('--teacher', default='', help='labeller of the OPTED fine-tunes (default: '
+                   'the finetune default, checkpoints/teacher-attention/teacher.pt)')
     p.add_argument('--label-goal-beyond-m', type=float, default=0.0,
                    help="OptedConfig.label_goal_beyond_m of the OPTED fine-tunes: Lambda's goal "
                         "at the log's end moved this far past it (0: at the end)")
@@ -128,7 +131,8 @@ def table1(argv=None) -> int:
                         '--scenes-per-iteration', str(args.scenes_per_iteration),
                         '--updates-per-iteration', str(args.updates_per_iteration),
                         '--label-window', args.label_window,
-                        '--label-goal-beyond-m', str(args.label_goal_beyond_m)])
+                        '--label-goal-beyond-m', str(args.label_goal_beyond_m),
+                        *(['--teacher', args.teacher] if args.teacher else [])])
                     if code:
                         return code
                     model, _ = load_student(run / 'student.pt')
@@ -156,12 +160,13 @@ def table1(argv=None) -> int:
                                                               else sys.argv[2:])
     goal = (f", Lambda's goal {args.label_goal_beyond_m:g} m past the log's end"
             if args.label_goal_beyond_m else '')
+    teacher = f', labeller {args.teacher}' if args.teacher else ''
     header = (f'# Table I analogue: camera students on held-out real scenes ({args.eval_scenes})\n\n'
               f'Command: `{command.strip()}`  \nCommit: {_commit()}  \nWall time of this '
               f'invocation: {wall:.0f} s (2 CPU cores; finished runs are reused)  \n'
               f'Fine-tuning: {args.scenes}, {args.epochs} epochs, {args.scenes_per_iteration} '
               f'episodes per iteration, labels of the {args.label_window} window'
-              f'{goal}; mean ± std '
+              f'{goal}{teacher}; mean ± std '
               f'over {args.seeds} training seeds (base: one deterministic evaluation).\n\n')
     (REPO / 'results').mkdir(exist_ok=True)
     write_text_atomic(REPO / 'results' / f'{args.out}.md', header + table)
@@ -370,6 +375,53 @@ def teacher_experiment(argv=None) -> int:
     _write_table(args.out, 'Teacher evaluation: native actions vs labels through Lambda and the MPC',
                  argv, 'teacher', rows, started,
                  f'Teacher: {args.teacher}; plans of 8 waypoints at 0.5 s re-planned every step.')
+    return 0
+
+
+def labels_experiment(argv=None) -> int:
+    from opted_trainer import label_diagnosis as diag
+    p = argparse.ArgumentParser(prog='opted experiment labels', description=diag.__doc__
+                                .splitlines()[0])
+    p.add_argument('--student', default='vavam', help=f'one of {sorted(STUDENTS)}, or a .pt')
+    p.add_argument('--teacher', default=str(REPO / 'checkpoints' / 'teacher-attention' /
+                                            'teacher.pt'))
+    p.add_argument('--scenes', default='womd:train')
+    p.add_argument('--label-goal-beyond-m', type=float, default=None,
+                   help="Lambda's goal at the log's end moved this far past it (default: the "
+                        "teacher checkpoint's)")
+    p.add_argument('--window', choices=('scored', 'episode'), default='scored',
+                   help='states of the scoring window only, or every visited state')
+    p.add_argument('--out', default='label-diagnosis')
+    args = p.parse_args(argv)
+    from opted_sim.bank import BankConfig
+    from opted_sim.control.mpc import MPCConfig
+    from opted_sim.render.rasterizer import Rasterizer
+    from opted_sim.scenes.sources import load_scene_set
+    from opted_student.driver import CameraStudentDriver
+    from opted_student.models import load_student
+    from opted_teacher.lambda_labeller import lambda_from_checkpoint
+    import numpy as np
+    torch.set_num_threads(1)
+    started = time.perf_counter()
+    model, _ = load_student(STUDENTS.get(args.student, args.student))
+    scenes = load_scene_set(args.scenes)
+    bank = pack_scenes(scenes, BankConfig())
+    labeller = lambda_from_checkpoint(args.teacher, bank, 40, args.label_goal_beyond_m)
+    driver = CameraStudentDriver(model, Rasterizer(scenes), MPCConfig())
+    states = diag.visit_and_label(driver, labeller, bank, np.arange(bank.num_scenes))
+    rows = diag.label_rows(states, scored_only=args.window == 'scored')
+    columns = [metrics.Column('states', 'States', 1.0, 0),
+               metrics.Column('median_accel_mps2', 'Median implied accel (m/s²)', 1.0, 1),
+               metrics.Column('brake_share', 'Labels braking < -2 m/s² (%)', 100.0, 0),
+               metrics.Column('median_pace', 'Median x@last / (v t)', 1.0, 2)]
+    goal = labeller.base.config.goal_beyond_end_m
+    _write_table(args.out, "Lambda's labels at the student's own states, by distance to the goal",
+                 argv, 'labels', rows, started,
+                 f'Student: {args.student}; teacher: {args.teacher}; scenes: {args.scenes} '
+                 f'({len(states.speed)} visited states, {int(states.scored.sum())} in the scoring '
+                 f"window); goal {goal:g} m past the log's end; {args.window} window, states at "
+                 '3 m/s or more. Implied accel: the constant acceleration reaching the label\'s '
+                 'first waypoint.', columns)
     return 0
 
 
@@ -644,7 +696,8 @@ def table3(argv=None) -> int:
 
 
 EXPERIMENTS = {'table1': table1, 'table3': table3, 'sample-efficiency': sample_efficiency,
-               'teacher': teacher_experiment, 'controller': controller_experiment}
+               'teacher': teacher_experiment, 'controller': controller_experiment,
+               'labels': labels_experiment}
 
 
 def main(argv=None) -> int:

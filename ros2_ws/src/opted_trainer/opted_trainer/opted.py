@@ -263,12 +263,17 @@ def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.nda
             actions, _ = driver.control(sim, executed)
         sim.step(actions)
         if config.label_window == 'scored' and config.method != 'bc':
-            m = sim.measurements                # what ends opted_sim.metrics' scoring window
-            cut = (m.collision != 0) | m.offroad | (m.route_distance >= corridor_m)
+            cut = window_ends(sim.measurements, corridor_m)
     rollouts = [episode_rollout(p) for p in parts if p]
     total = time.perf_counter() - started
     return rollouts, {'states': states, 'collect_s': total - label_s, 'label_s': label_s,
                       'recovering_fraction': recovering / max(states, 1)}
+
+
+def window_ends(m, corridor_m: float) -> np.ndarray:
+    """(N,) bool: the step these Measurements describe ends opted_sim.metrics' scoring window (a
+    collision, off-road or a corridor exit)."""
+    return (m.collision != 0) | m.offroad | (m.route_distance >= corridor_m)
 
 
 def decoder_optimiser(model, config: OptedConfig) -> torch.optim.Optimizer:
