@@ -1,5 +1,6 @@
 """Helpers the ROS and student tests share: a tiny student, spinning until a condition holds,
-one torch thread, the trainer tests' two hand scenes and log-replay labeller, and an `opted graph`
+one torch thread, the trainer tests' two hand scenes and log-replay labeller, the
+parked-car loop of the label-window tests, and an `opted graph`
 process interrupted while it drives."""
 import contextlib
 import os
@@ -28,6 +29,23 @@ def two_hand_scenes(prefix: str, steps: int):
                                            steps=steps), scene_id=f'{prefix}#a'),
             dataclasses.replace(scene_with([], ego_speed=5.0, steps=steps),
                                 scene_id=f'{prefix}#b')]
+
+
+def parked_car_loop():
+    """A scene whose student (untrained, width 8, seed 0) drives into a car parked in its lane 25 m
+    ahead (log at 8 m/s for 3 s), with a log-replaying Lambda: (scene, bank, model, labeller)."""
+    from hand_scenes import scene_with
+    from opted_sim.bank import pack_scenes
+    from opted_sim.render.camera import CameraSpec
+    from opted_sim.simulator import Simulator
+    from opted_student.models import build_student, ltf_config
+    from opted_teacher.lambda_labeller import Lambda, LogReplayTeacher
+    scene = scene_with([(25.0, 0.0, 0.0, 4.5, 2.0)], ego_speed=8.0, steps=31)
+    bank = pack_scenes([scene])
+    torch.manual_seed(0)
+    model = build_student(ltf_config(width=8, latent=32, hidden=64,
+                                     camera=CameraSpec(width_px=64, height_px=32)))
+    return scene, bank, model, Lambda(Simulator(bank, 1), LogReplayTeacher(), horizon_steps=40)
 
 
 def log_replay_labeller(scenes):

@@ -1,16 +1,10 @@
 """experiment labels: what Lambda tells a student at the states it visits."""
 import numpy as np
 import pytest
-import torch
-from hand_scenes import scene_with
+from helpers import parked_car_loop
 
-from opted_sim.bank import pack_scenes
-from opted_sim.render.camera import CameraSpec
 from opted_sim.render.rasterizer import Rasterizer
-from opted_sim.simulator import Simulator
 from opted_student.driver import CameraStudentDriver
-from opted_student.models import build_student, ltf_config
-from opted_teacher.lambda_labeller import Lambda, LogReplayTeacher
 from opted_trainer.label_diagnosis import VisitedStates, implied_accel, label_rows, visit_and_label
 from opted_trainer.opted import OptedConfig, collect
 
@@ -48,12 +42,7 @@ def test_visited_states_are_the_collected_ones_with_their_goal_distance():
     """The student drives into a car parked in its lane: every visited state is kept, the
     scored ones are the states OPTED's 'scored' window labels, and the goal distance at the
     start is the log's 24 m ahead (8 m/s for 3 s)."""
-    scene = scene_with([(25.0, 0.0, 0.0, 4.5, 2.0)], ego_speed=8.0, steps=31)
-    bank = pack_scenes([scene])
-    cam = CameraSpec(width_px=64, height_px=32)
-    torch.manual_seed(0)
-    model = build_student(ltf_config(width=8, latent=32, hidden=64, camera=cam))
-    labeller = Lambda(Simulator(bank, 1), LogReplayTeacher(), horizon_steps=40)
+    scene, bank, model, labeller = parked_car_loop()
     states = visit_and_label(CameraStudentDriver(model, Rasterizer([scene])), labeller, bank,
                              np.array([0]))
     scored, _ = collect(CameraStudentDriver(model, Rasterizer([scene])), labeller, bank,

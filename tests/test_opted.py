@@ -156,13 +156,9 @@ def test_the_scored_label_window_ends_at_the_first_collision():
     """label_window 'scored' keeps the states up to the one where the scoring window ends (here
     the student drives into a car parked in its lane), 'episode' every visited state; the kept
     states are the same pairs."""
-    scene = scene_with([(25.0, 0.0, 0.0, 4.5, 2.0)], ego_speed=8.0, steps=31)
-    bank = pack_scenes([scene])
-    cam = CameraSpec(width_px=64, height_px=32)
-    torch.manual_seed(0)
-    model = build_student(ltf_config(width=8, latent=32, hidden=64, camera=cam))
-    labeller = Lambda(Simulator(bank, 1), LogReplayTeacher(), horizon_steps=40)
+    from helpers import parked_car_loop
     from opted_trainer.opted import collect
+    scene, bank, model, labeller = parked_car_loop()
     rollouts = {}
     for window in ('episode', 'scored'):
         driver = CameraStudentDriver(model, Rasterizer([scene]))
