@@ -548,16 +548,16 @@ def _cell(stats: Mapping[str, float] | None, column: Column) -> str:
 
 
 def markdown_table(rows: Mapping[str, Mapping[str, Mapping[str, float]]],
-                   columns: Sequence[Column] | None = None) -> str:
+                   columns: Sequence[Column] | None = None, first: str = 'Method') -> str:
     """Markdown table, one row per method, cells "mean ± std" (from `aggregate_over_seeds`).
 
     rows: method name -> metric -> {'mean', 'std'}. columns: default the TABLE_COLUMNS that at
     least one method reports. A metric a method lacks shows as '–'; without a std (one seed)
-    a cell shows the mean alone.
+    a cell shows the mean alone. first: the header of the row-name column.
     """
     if columns is None:
         columns = [c for c in TABLE_COLUMNS if any(c.key in metrics for metrics in rows.values())]
-    lines = ['| Method | ' + ' | '.join(c.header for c in columns) + ' |',
+    lines = [f'| {first} | ' + ' | '.join(c.header for c in columns) + ' |',
              '|---|' + '---:|' * len(columns)]
     for method, metrics in rows.items():
         cells = [_cell(metrics.get(c.key), c) for c in columns]

@@ -324,12 +324,12 @@ def _plot_curves(png: Path, curves: dict, teacher: float, bar: float):
 
 
 def _write_table(out: str, title: str, argv, name: str, rows: dict, started: float, notes: str,
-                 columns=None):
+                 columns=None, first: str = 'Method'):
     command = f'scripts/opted experiment {name} ' + ' '.join(argv if argv is not None
                                                                else sys.argv[2:])
     wall = time.perf_counter() - started
     table = metrics.markdown_table({k: {m: {'mean': v} for m, v in r.items()}
-                                    for k, r in rows.items()}, columns)
+                                    for k, r in rows.items()}, columns, first)
     text = (f'# {title}\n\nCommand: `{command.strip()}`  \nCommit: {_commit()}  \nWall time: '
             f'{wall:.0f} s (2 CPU cores)  \n{notes}\n\n{table}')
     (REPO / 'results').mkdir(exist_ok=True)
@@ -421,7 +421,7 @@ def labels_experiment(argv=None) -> int:
                  f'({len(states.speed)} visited states, {int(states.scored.sum())} in the scoring '
                  f"window); goal {goal:g} m past the log's end; {args.window} window, states at "
                  '3 m/s or more. Implied accel: the constant acceleration reaching the label\'s '
-                 'first waypoint.', columns)
+                 'first waypoint.', columns, first='States by distance to the goal')
     return 0
 
 
