@@ -11,7 +11,6 @@ physical units (acceleration m/s^2, steering rad), read from the simulator's cur
 from __future__ import annotations
 
 import dataclasses
-
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor

@@ -41,6 +41,7 @@ REPO = repo_root()
 STUDENTS = {'ltf': REPO / 'checkpoints' / 'student-ltf' / 'student.pt',
             'vavam': REPO / 'checkpoints' / 'student-vavam' / 'student.pt'}
 METHODS = ('base', 'bc', 'road', 'opted')
+SHIPPED_TEACHER = REPO / 'checkpoints' / 'teacher-attention' / 'teacher.pt'   # the labeller
 
 
 def _commit() -> str:
@@ -94,7 +95,8 @@ def table1(argv=None) -> int:
                    'the finetune default, checkpoints/teacher-attention/teacher.pt)')
     p.add_argument('--label-goal-beyond-m', type=float, default=0.0,
                    help="OptedConfig.label_goal_beyond_m of the OPTED fine-tunes: Lambda's goal "
-                        "at the log's end moved this far past it (0: at the end)")
+                        "at the log's end moved this far past it (0: where the teacher's "
+                        'checkpoint has it)')
     p.add_argument('--out', default='table1', help='results/<out>.md and .json')
     p.add_argument('--finished-only', action='store_true',
                    help='tabulate the runs that have finished, train nothing (rows name their '
@@ -218,8 +220,7 @@ def sample_efficiency(argv=None) -> int:
                                 description='scene score against closed-loop training episodes '
                                             'for OPTED and RLFT from the same BC action student')
     p.add_argument('--student', default=str(REPO / 'checkpoints' / 'student-action' / 'student.pt'))
-    p.add_argument('--teacher', default=str(REPO / 'checkpoints' / 'teacher-attention' /
-                                            'teacher.pt'))
+    p.add_argument('--teacher', default=str(SHIPPED_TEACHER))
     p.add_argument('--scenes', default='gen:target:2000:1', help='training scenes')
     p.add_argument('--eval-scenes', default='gen:target:200:1000', help='held-out scenes')
     p.add_argument('--opted-iterations', type=int, default=60, help='32 episodes each')
@@ -343,8 +344,7 @@ def teacher_experiment(argv=None) -> int:
     p = argparse.ArgumentParser(prog='opted experiment teacher',
                                 description='teacher labels executed through Lambda + MPC vs the '
                                             "teacher's native actions")
-    p.add_argument('--teacher', default=str(REPO / 'checkpoints' / 'teacher-attention' /
-                                            'teacher.pt'))
+    p.add_argument('--teacher', default=str(SHIPPED_TEACHER))
     p.add_argument('--scenes', default='womd:test,gen:target:200:1000',
                    help='comma-separated scene sets, one block of rows each')
     p.add_argument('--out', default='teacher_eval')
@@ -379,17 +379,19 @@ def teacher_experiment(argv=None) -> int:
 
 
 def labels_experiment(argv=None) -> int:
+    import numpy as np
+
     from opted_trainer import label_diagnosis as diag
+    from opted_trainer.opted import LABEL_WINDOWS
     p = argparse.ArgumentParser(prog='opted experiment labels', description=diag.__doc__
                                 .splitlines()[0])
     p.add_argument('--student', default='vavam', help=f'one of {sorted(STUDENTS)}, or a .pt')
-    p.add_argument('--teacher', default=str(REPO / 'checkpoints' / 'teacher-attention' /
-                                            'teacher.pt'))
+    p.add_argument('--teacher', default=str(SHIPPED_TEACHER))
     p.add_argument('--scenes', default='womd:train')
     p.add_argument('--label-goal-beyond-m', type=float, default=None,
                    help="Lambda's goal at the log's end moved this far past it (default: the "
                         "teacher checkpoint's)")
-    p.add_argument('--window', choices=('scored', 'episode'), default='scored',
+    p.add_argument('--window', choices=LABEL_WINDOWS, default='scored',
                    help='states of the scoring window only, or every visited state')
     p.add_argument('--out', default='label-diagnosis')
     args = p.parse_args(argv)
@@ -400,7 +402,6 @@ def labels_experiment(argv=None) -> int:
     from opted_student.driver import CameraStudentDriver
     from opted_student.models import load_student
     from opted_teacher.lambda_labeller import lambda_from_checkpoint
-    import numpy as np
     torch.set_num_threads(1)
     started = time.perf_counter()
     model, _ = load_student(STUDENTS.get(args.student, args.student))
@@ -458,7 +459,7 @@ def controller_experiment(argv=None) -> int:
     return 0
 
 
-TEACHERS = {'attention + dense (ours)': REPO / 'checkpoints' / 'teacher-attention' / 'teacher.pt',
+TEACHERS = {'attention + dense (ours)': SHIPPED_TEACHER,
             'LSTM + sparse': REPO / 'checkpoints' / 'teacher-lstm-sparse' / 'teacher.pt',
             'LSTM + dense': REPO / 'checkpoints' / 'teacher-lstm-dense' / 'teacher.pt'}
 WAYPOINT_STUDENT = REPO / 'checkpoints' / 'student-vector-waypoint' / 'student.pt'

@@ -101,7 +101,7 @@ def main(argv=None) -> int:
     renderer = Rasterizer(scenes + eval_scenes)
     bank = pack_scenes(scenes, BankConfig())
     labeller = lambda_from_checkpoint(args.teacher, bank, config.label_horizon_steps,
-                                      goal_beyond_end_m=config.label_goal_beyond_m or None) \
+                                      goal_beyond_end_m=config.label_goal_override) \
         if config.method == 'opted' else None
     mpc = MPCConfig(friction_circle=args.friction_circle)
     trainer = OptedTrainer(model, CameraStudentDriver(model, renderer, mpc), labeller, bank,

@@ -71,6 +71,11 @@ class OptedConfig:
                'whose scale the pretrain logs set; LTF: the same L1)'})
     seed: int = field(default=0, metadata={'doc': 'scene order and minibatch seed'})
 
+    @property
+    def label_goal_override(self) -> float | None:
+        """`label_goal_beyond_m` as lambda_from_checkpoint's override (None: the checkpoint's)."""
+        return self.label_goal_beyond_m or None
+
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"OptedConfig.method: '{self.method}' is not one of {METHODS}")

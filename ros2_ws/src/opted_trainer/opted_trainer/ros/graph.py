@@ -312,7 +312,7 @@ class DrivingGraph:
                 if teacher is None:
                     raise ValueError("the 'opted' trainer needs a teacher (its label service)")
                 self.teacher = self._label_server(teacher, context, given,
-                                                  trainer.label_goal_beyond_m)
+                                                  trainer.label_goal_override)
                 self.nodes.append(self.teacher)
             inputs = [(f'/trainer/input/{group_topic(g, t)}', in_group(g, source))
                       for g in groups for t, source in TRAINER_INPUTS.items()]
@@ -344,13 +344,13 @@ class DrivingGraph:
             self.executor.add_node(node)
 
     @staticmethod
-    def teacher_labeller(teacher: str | Path, bank, goal_beyond_end_m: float = 0.0):
+    def teacher_labeller(teacher: str | Path, bank, goal_beyond_end_m: float | None = None):
         """Lambda with a teacher checkpoint over `bank`, as the Labeller of the label service
-        (`goal_beyond_end_m`: OptedConfig.label_goal_beyond_m)."""
+        (`goal_beyond_end_m`: OptedConfig.label_goal_override)."""
         from opted_teacher.lambda_labeller import TeacherLabeller, lambda_from_checkpoint
-        return TeacherLabeller(lambda_from_checkpoint(teacher, bank, 40, goal_beyond_end_m or None))
+        return TeacherLabeller(lambda_from_checkpoint(teacher, bank, 40, goal_beyond_end_m))
 
-    def _label_server(self, teacher, context, scenes, goal_beyond_end_m: float = 0.0):
+    def _label_server(self, teacher, context, scenes, goal_beyond_end_m: float | None = None):
         """The teacher's label service over every scene the graph may drive."""
         from opted_sim.bank import pack_scenes
         from opted_teacher.ros.label_server import LabelServer
