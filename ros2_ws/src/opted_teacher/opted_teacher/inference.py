@@ -1,6 +1,6 @@
 """Fast inference of a trained `AttentionTeacher`: its mean actions from the simulator's
-observation, equal to the module's forward up to float32 rounding at about a third of the cost
-(Lambda runs it 40 times per label).
+observation, equal to the module's forward up to float32 rounding at about a quarter of the
+cost (Lambda runs it 40 times per label).
 
 The cost of the module is in its agent and road tokens (32 + 64 per state): a token MLP (Linear,
 LayerNorm, GELU, Linear) and a single-query cross-attention over them. Rearranged, exactly:
@@ -9,14 +9,18 @@ LayerNorm, GELU, Linear) and a single-query cross-attention over them. Rearrange
   x' = (x, one-hot) or (x, 1), 15 or 8 inputs. LayerNorm centres z over its w features (A: A_z
   with each column's mean over the features removed) and divides by s = sqrt(|A x'|^2 / w + eps)
   = sqrt(|R x'|^2 / w + eps) with A = QR, so LN(z) = gain * (A x') / s + bias, computed per token
-  from its few inputs (`_first_layer`, a numba kernel, valid tokens only; the others are zeros
-  and masked out of the attention).
+  from its few inputs (valid tokens only: the others are masked out of the attention).
 - The token MLP ends in a Linear and the attention's key, value and output projections are
   linear, so with one query they fold into per-query vectors: the score of token j in head h is
   <u_j, g_h(q)> + c_h(q) over the hidden features u_j = GELU(LN(z_j)) (the key bias adds the same
   to every token and cancels; the learned null token has its own score), and the output is
   M @ (sum_j p_hj u_j) plus bias terms weighted by the null token's probability. Per token that is
   2 x heads x w multiply-adds instead of the w x w and w x 2w products.
+
+`_attend`, one numba kernel, runs that whole token path a state at a time: its token features
+(n x w) stay in the core's L1 cache instead of passing through memory as (B, n, w) tensors
+between torch operations, which bounded the speed of the step before. Its GELU uses a rational
+erf (no exp, so it vectorises) within 4.3e-7 of erf; the ego encoder and the trunk keep torch's.
 """
 from __future__ import annotations
 
@@ -33,17 +37,44 @@ from opted_teacher.policy import (
 )
 
 
-@numba.njit(cache=True, nogil=True, fastmath={'reassoc', 'contract'})
-def _first_layer(x, types, mask, root, first, bias, eps, categories):
-    """LayerNorm(first Linear) of every valid token, zeros elsewhere: (B, n, w) float32. x: (B, n,
-    f) raw inputs; types: (B, n) road types (categories > 0) or unused; root: (f + max(categories,
-    1), r) and first: (f + max(categories, 1), w), the rows of the inputs x' (module docstring)."""
+# erf(z) ~ z P(z^2) / Q(z^2) on |z| <= 4 (|erf(z) - 1| < 2e-8 beyond): a (5, 5) rational fitted
+# here by weighted least squares on the relative error; in float32 it is within 4.3e-7 of erf.
+_ERF_P = (1.128379156e+00, 1.910448067e-01, 5.278536587e-02, 3.781334017e-03, 2.831547674e-04,
+          2.016574255e-06)
+_ERF_Q = (1.0, 5.026419170e-01, 1.143298178e-01, 1.500059231e-02, 1.162590844e-03,
+          3.765748564e-05)
+_P0, _P1, _P2, _P3, _P4, _P5 = (np.float32(c) for c in _ERF_P)
+_Q0, _Q1, _Q2, _Q3, _Q4, _Q5 = (np.float32(c) for c in _ERF_Q)
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _gelu(v):
+    """GELU(v) = v (1 + erf(v / sqrt 2)) / 2 from the rational erf above: no exp, so a loop of
+    these vectorises (libm's erf does not)."""
+    z = min(max(v * np.float32(0.70710678), np.float32(-4.0)), np.float32(4.0))
+    t = z * z
+    num = ((((_P5 * t + _P4) * t + _P3) * t + _P2) * t + _P1) * t + _P0
+    den = ((((_Q5 * t + _Q4) * t + _Q3) * t + _Q2) * t + _Q1) * t + _Q0
+    return np.float32(0.5) * v * (np.float32(1.0) + z * num / den)
+
+
+@numba.njit(cache=True, nogil=True, fastmath={'reassoc', 'contract', 'arcp'}, error_model='numpy')
+def _attend(x, types, mask, root, first, bias, eps, categories, g, pooled, p_null):
+    """The whole token path of one token set, a state at a time in the CPU's caches: for every
+    valid token u = GELU(LayerNorm(first Linear)) (module docstring), its score in each head
+    <u, g_h> + g_h[w], the softmax with the null token's score g_h[w + 1], and the pooled hidden
+    features sum_j p_hj u_j. x: (B, n, f) raw inputs; types: (B, n) road types (categories > 0)
+    or unused; root: (f + max(categories, 1), r) and first: (f + max(categories, 1), w), the rows
+    of the inputs x'; g: (B, h, w + 2). Writes pooled (B, h, w) and p_null (B, h)."""
     b, n, f = x.shape
-    r_dim, w = root.shape[1], first.shape[1]
-    out = np.zeros((b, n, w), np.float32)
-    r = np.zeros(r_dim, np.float32)
-    y = np.zeros(w, np.float32)
+    r_dim, w, heads = root.shape[1], first.shape[1], g.shape[1]
+    u = np.empty((n, w), np.float32)
+    s = np.empty((heads, n), np.float32)
+    r = np.empty(r_dim, np.float32)
+    acc = np.empty(w, np.float32)
+    y = np.empty(w, np.float32)
     for i in range(b):
+        count = 0
         for j in range(n):
             if not mask[i, j]:
                 continue
@@ -54,6 +85,8 @@ def _first_layer(x, types, mask, root, first, bias, eps, categories):
                 y[c] = first[row, c]
             for a in range(f):
                 xa = x[i, j, a]
+                if xa == 0.0:                 # (traffic-light flags are mostly off)
+                    continue
                 for c in range(r_dim):
                     r[c] += xa * root[a, c]
                 for c in range(w):
@@ -63,8 +96,33 @@ def _first_layer(x, types, mask, root, first, bias, eps, categories):
                 var += r[c] * r[c]
             scale = np.float32(1.0) / np.sqrt(var + eps)
             for c in range(w):
-                out[i, j, c] = y[c] * scale + bias[c]
-    return out
+                u[count, c] = _gelu(y[c] * scale + bias[c])
+            for h in range(heads):
+                score = g[i, h, w]
+                for c in range(w):
+                    score += g[i, h, c] * u[count, c]
+                s[h, count] = score
+            count += 1
+        for h in range(heads):
+            null = g[i, h, w + 1]
+            top = null
+            for k in range(count):
+                top = max(top, s[h, k])
+            e_null = np.exp(null - top)
+            total = e_null
+            for k in range(count):
+                s[h, k] = np.exp(s[h, k] - top)
+                total += s[h, k]
+            inv = np.float32(1.0) / total
+            p_null[i, h] = e_null * inv
+            for c in range(w):
+                acc[c] = 0.0
+            for k in range(count):
+                pk = s[h, k] * inv
+                for c in range(w):
+                    acc[c] += pk * u[k, c]
+            for c in range(w):
+                pooled[i, h, c] = acc[c]
 
 
 class _AbsorbedTokens:
@@ -83,7 +141,9 @@ class _AbsorbedTokens:
         extra = dbl(first.weight)[:, features:] + b1[:, None] if self.categories else b1[:, None]
         a = torch.cat([w1, extra], 1)                                      # (w, inputs)
         a = a - a.mean(0, keepdim=True)
-        self.root = (torch.linalg.qr(a).R / math.sqrt(w)).t().float().contiguous().numpy()
+        root = (torch.linalg.qr(a).R / math.sqrt(w)).t().float()
+        # Zero columns up to a multiple of 8 (whole vector registers; they add 0 to |R x'|^2).
+        self.root = F.pad(root, (0, -root.shape[1] % 8)).contiguous().numpy()
         self.eps = np.float32(ln.eps)
         self.first = (a * dbl(ln.weight)[:, None]).t().float().contiguous().numpy()  # (inputs, w)
         self.ln_bias = dbl(ln.bias).float().numpy()
@@ -113,18 +173,14 @@ class _AbsorbedTokens:
     def __call__(self, query, x, mask, types=None):
         b = x.shape[0]
         types = np.zeros((1, 1), np.int8) if types is None else types.numpy()
-        u = F.gelu(torch.from_numpy(_first_layer(x.numpy(), types, mask.numpy(), self.root,
-                                                 self.first, self.ln_bias, self.eps,
-                                                 self.categories)))       # (B, n, w)
         q = F.linear(query, self.wq, self.bq).view(b, self.heads, self.dim)
-        g = torch.bmm(q.transpose(0, 1), self.key).transpose(0, 1)        # (B, h, w + 2)
-        w = u.shape[-1]
-        scores = torch.baddbmm(g[:, :, w:w + 1], g[:, :, :w], u.transpose(1, 2))
-        scores = scores.masked_fill_(~mask[:, None, :], -math.inf)
-        p = torch.softmax(torch.cat([g[:, :, w + 1:], scores], -1), -1)  # (B, h, 1 + n)
-        pooled = torch.bmm(p[:, :, 1:], u)                                # (B, h, w)
+        g = torch.bmm(q.transpose(0, 1), self.key).transpose(0, 1).contiguous()  # (B, h, w + 2)
+        w = self.first.shape[1]
+        pooled, p_null = torch.empty(b, self.heads, w), torch.empty(b, self.heads)
+        _attend(x.numpy(), types, mask.numpy(), self.root, self.first, self.ln_bias, self.eps,
+                self.categories, g.numpy(), pooled.numpy(), p_null.numpy())
         out = torch.addmm(self.bias, pooled.reshape(b, self.heads * w), self.value)
-        return out.addmm_(p[:, :, 0], self.value_null)
+        return out.addmm_(p_null, self.value_null)
 
 
 def _detached(module: nn.Module) -> list[torch.Tensor]:
@@ -134,8 +190,6 @@ def _detached(module: nn.Module) -> list[torch.Tensor]:
 class AttentionInference:
     """Mean actions (normalised) and log-std of a trained AttentionTeacher, from a snapshot of its
     weights: no autograd, no value head. Rebuild it after the weights change."""
-
-    chunk = 256     # rows per pass: a pass's token features stay in the CPU's caches
 
     def __init__(self, model: AttentionTeacher):
         with torch.no_grad():
@@ -154,11 +208,7 @@ class AttentionInference:
     def __call__(self, obs):
         """obs: the simulator's observation as CPU tensors (`ppo.obs_to_torch`) ->
         (mean (B, 2), log_std (2,)), normalised."""
-        batch = obs['ego'].shape[0]
-        if batch <= self.chunk:
-            return self._mean(obs), self.log_std
-        return torch.cat([self._mean({k: v[i:i + self.chunk] for k, v in obs.items()})
-                          for i in range(0, batch, self.chunk)]), self.log_std
+        return self._mean(obs), self.log_std
 
     def _mean(self, obs):
         w1, b1, ln_w, ln_b, w2, b2 = self.ego_enc
