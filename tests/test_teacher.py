@@ -322,6 +322,16 @@ def _randomised(model):
     return model
 
 
+def test_the_inference_gelu_matches_torch_to_float32_rounding():
+    from opted_teacher.inference import _gelu
+    x = np.concatenate([np.linspace(-12, 12, 4801), [-1e4, -6.0, 0.0, 1e-6, 6.0, 1e4]])
+    fast = np.array([_gelu(np.float32(v)) for v in x], np.float64)
+    exact = torch.nn.functional.gelu(torch.from_numpy(x)).numpy()          # float64 erf
+    # erf within 4.3e-7 of the truth: GELU within |x| 2.2e-7 (+ rounding); the tails are x or 0.
+    assert np.all(np.abs(fast - exact) <= 2.5e-7 * np.abs(x) + 1e-7)
+    assert list(fast[[-6, -5, -4, -2, -1]]) == [0.0, 0.0, 0.0, 6.0, 1e4]
+
+
 def test_attention_inference_equals_the_module_forward():
     import copy
     from opted_teacher.inference import AttentionInference

@@ -50,12 +50,15 @@ _Q0, _Q1, _Q2, _Q3, _Q4, _Q5 = (np.float32(c) for c in _ERF_Q)
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
 def _gelu(v):
     """GELU(v) = v (1 + erf(v / sqrt 2)) / 2 from the rational erf above: no exp, so a loop of
-    these vectorises (libm's erf does not)."""
-    z = min(max(v * np.float32(0.70710678), np.float32(-4.0)), np.float32(4.0))
-    t = z * z
+    these vectorises (libm's erf does not). Beyond |v / sqrt 2| = 4 it is v or 0 (within 1e-7 of
+    GELU; 1 + erf there would only be float32 rounding)."""
+    z = v * np.float32(0.70710678)
+    zc = min(max(z, np.float32(-4.0)), np.float32(4.0))
+    t = zc * zc
     num = ((((_P5 * t + _P4) * t + _P3) * t + _P2) * t + _P1) * t + _P0
     den = ((((_Q5 * t + _Q4) * t + _Q3) * t + _Q2) * t + _Q1) * t + _Q0
-    return np.float32(0.5) * v * (np.float32(1.0) + z * num / den)
+    out = np.float32(0.5) * v * (np.float32(1.0) + zc * num / den)
+    return v if z >= np.float32(4.0) else (np.float32(0.0) if z <= np.float32(-4.0) else out)
 
 
 @numba.njit(cache=True, nogil=True, fastmath={'reassoc', 'contract', 'arcp'}, error_model='numpy')
