@@ -214,6 +214,9 @@ def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.nda
     """Drive scenes `rows` of `bank` closed loop with the student, labelling every visited state.
 
     labeller: an `opted_teacher.lambda_labeller.Lambda` over the same bank (used by 'opted').
+    OPTED's labels do not change what the student executes, so the states are labelled in one
+    batch when the drive ends (Lambda's workers get whole parts of it; the labels do not depend
+    on the batching beyond float32 rounding). RoaD's targets are executed: they are made at once.
     Returns one rollout dict per scene (tensors over its labelled steps) and collection stats.
     """
     import time
@@ -228,6 +231,7 @@ def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.nda
     ended = np.zeros(len(rows), bool)        # label_window 'scored': past the window's last state
     cut = np.zeros(len(rows), bool)          # the state now is the window's last (kept)
     corridor_m = MetricsConfig().corridor_m
+    visited: list[tuple] = []                # 'opted': (rows, scenes, steps, ego) to label
     started = time.perf_counter()
     for t in range(steps - 1):
         st = sim.state
@@ -245,8 +249,8 @@ def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.nda
             scenes, tsteps, ego = st.scene[live], st.t[live], st.ego[live]
             t0 = time.perf_counter()
             if config.method == 'opted':
-                labels = labeller.label(scenes, tsteps, ego, times)
-                target, valid = labels.waypoints, labels.valid
+                visited.append((live, scenes, tsteps, ego))
+                target = valid = [None] * len(live)          # labelled after the drive
             else:
                 target, valid, rec = logged_targets(config, bank, sim, scenes, tsteps, times,
                                                     ego, step.plan[live])
@@ -269,6 +273,19 @@ def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.nda
         sim.step(actions)
         if config.label_window == 'scored' and config.method != 'bc':
             cut = window_ends(sim.measurements, corridor_m)
+    if visited:
+        t0 = time.perf_counter()
+        scenes, tsteps, ego = (np.concatenate(x) for x in list(zip(*visited))[1:])
+        labels = labeller.label(scenes, tsteps, ego, times)
+        k = 0
+        filled = np.zeros(len(rows), np.int64)     # each scene's states come in step order
+        for live, *_ in visited:
+            for i in live:
+                part = parts[i][filled[i]]
+                part['target'], part['valid'] = labels.waypoints[k], labels.valid[k]
+                filled[i] += 1
+                k += 1
+        label_s += time.perf_counter() - t0
     rollouts = [episode_rollout(p) for p in parts if p]
     total = time.perf_counter() - started
     return rollouts, {'states': states, 'collect_s': total - label_s, 'label_s': label_s,
