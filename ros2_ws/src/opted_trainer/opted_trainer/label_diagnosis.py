@@ -44,7 +44,8 @@ def implied_accel(label: np.ndarray, speed: np.ndarray, times: np.ndarray) -> np
 def visit_and_label(driver, labeller, bank: SceneBank, rows: np.ndarray,
                     sim_config: SimConfig = SimConfig()) -> VisitedStates:
     """Drive scenes `rows` with the student (`CameraStudentDriver`) and label each state it
-    visits with `labeller` (a Lambda over `bank`)."""
+    visits with `labeller` (a Lambda over `bank`), in one batch when the drive ends (as
+    `opted.collect` does)."""
     times = driver.times
     sim = Simulator(bank, len(rows), sim_config)
     sim.reset(rows)
@@ -52,26 +53,27 @@ def visit_and_label(driver, labeller, bank: SceneBank, rows: np.ndarray,
     corridor_m = MetricsConfig().corridor_m
     ended = np.zeros(len(rows), bool)     # past the window's last state
     cut = np.zeros(len(rows), bool)       # this state is the window's last (still scored)
-    parts: dict[str, list] = {k: [] for k in ('speed', 'label', 'label_valid', 'goal_m',
-                                              'scored')}
+    parts: dict[str, list] = {k: [] for k in ('scene', 'step', 'ego', 'goal_m', 'scored')}
     for _ in range(int(bank.num_steps[rows].max()) - 1):
         st = sim.state
         live = np.nonzero(st.t < bank.num_steps[st.scene] - 1)[0]
         step = driver.plan(sim)
         if len(live):
             scenes, steps, ego = st.scene[live], st.t[live], st.ego[live]
-            labels = labeller.label(scenes, steps, ego, times)
             end = sim.log_ego_state(scenes, bank.num_steps[scenes] - 1)[:, None, :2]
-            parts['speed'].append(ego[:, 3])
-            parts['label'].append(labels.waypoints)
-            parts['label_valid'].append(labels.valid)
+            parts['scene'].append(scenes)
+            parts['step'].append(steps)
+            parts['ego'].append(ego)
             parts['goal_m'].append(np.linalg.norm(to_local(ego, end)[:, 0], axis=-1))
             parts['scored'].append(~ended[live])
         ended |= cut
         actions, _ = driver.control(sim, step.plan)
         sim.step(actions)
         cut = window_ends(sim.measurements, corridor_m)
-    return VisitedStates(np.asarray(times), **{k: np.concatenate(v) for k, v in parts.items()})
+    visited = {k: np.concatenate(v) for k, v in parts.items()}
+    labels = labeller.label(visited['scene'], visited['step'], visited['ego'], times)
+    return VisitedStates(np.asarray(times), visited['ego'][:, 3], labels.waypoints, labels.valid,
+                         visited['goal_m'], visited['scored'])
 
 
 def label_rows(states: VisitedStates, scored_only: bool = True, min_speed: float = 3.0,
