@@ -1,6 +1,6 @@
 """Fast inference of a trained `AttentionTeacher`: its mean actions from the simulator's
-observation, equal to the module's forward up to float32 rounding at about a quarter of the
-cost (Lambda runs it 40 times per label).
+observation, equal to the module's forward up to float32 rounding at under a third of the cost
+(Lambda runs it 40 times per label; `scripts/opted bench teacher` times both).
 
 The cost of the module is in its agent and road tokens (32 + 64 per state): a token MLP (Linear,
 LayerNorm, GELU, Linear) and a single-query cross-attention over them. Rearranged, exactly:
