@@ -579,3 +579,17 @@ def test_a_teacher_trained_with_its_goal_past_the_log_end_labels_with_it(tmp_pat
     # a resumed run with another goal is refused (the setting is pinned)
     assert train.main(['--run-dir', str(run), '--scenes', 'gen:target:2', '--iterations', '2',
                        '--num-envs', '4', '--rollout-steps', '4', '--threads', '1']) == 2
+
+
+def test_bench_label_prints_its_rate_as_the_last_json_line(capsys):
+    import json
+    from opted_teacher.bench import label
+    threads = torch.get_num_threads()
+    try:
+        assert label(['--scenes', 'gen:target:4', '--batch', '8', '--rounds', '1',
+                      '--workers', '1', '--threads', '1']) == 0
+    finally:
+        torch.set_num_threads(threads)
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out['labels_per_s_k40'] > 0 and out['workers'] == 1 and out['batch'] == 8
+    assert (out['max_agents'], out['max_roads']) == (32, 64)        # the shipped teacher's

@@ -83,6 +83,8 @@ def label(argv=None) -> int:
                         "teacher of --width")
     p.add_argument('--batch', type=int, default=512)
     p.add_argument('--rounds', type=int, default=3)
+    p.add_argument('--workers', type=int, default=None,
+                   help="Lambda's worker threads (default: 2 on two cores or more)")
     args = p.parse_args(argv)
     if args.teacher == 'untrained':
         model, config = build_teacher(TeacherConfig(width=args.width)), SimConfig(max_agents=32,
@@ -92,7 +94,7 @@ def label(argv=None) -> int:
         config = teacher_sim_config(payload)
     sim = _simulator(args, 1, config)
     bank = sim.bank
-    labeller = Lambda(sim, TorchTeacher(model), 40)
+    labeller = Lambda(sim, TorchTeacher(model), 40, workers=args.workers)
     c = model.config
     print(f'teacher: {args.teacher} ({c.kind}, width {c.width}, {c.heads} heads); observation '
           f'{sim.config.max_agents} agents / {sim.config.max_roads} roads; {bank.num_scenes} '
