@@ -231,7 +231,8 @@ def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.nda
     ended = np.zeros(len(rows), bool)        # label_window 'scored': past the window's last state
     cut = np.zeros(len(rows), bool)          # the state now is the window's last (kept)
     corridor_m = MetricsConfig().corridor_m
-    visited: list[tuple] = []                # 'opted': (rows, scenes, steps, ego) to label
+    visited: list[tuple] = []                # 'opted': (scenes, steps, ego) to label after
+    unlabelled: list[dict] = []              # ... and their rollout entries, in that order
     started = time.perf_counter()
     for t in range(steps - 1):
         st = sim.state
@@ -249,7 +250,7 @@ def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.nda
             scenes, tsteps, ego = st.scene[live], st.t[live], st.ego[live]
             t0 = time.perf_counter()
             if config.method == 'opted':
-                visited.append((live, scenes, tsteps, ego))
+                visited.append((scenes, tsteps, ego))
                 target = valid = [None] * len(live)          # labelled after the drive
             else:
                 target, valid, rec = logged_targets(config, bank, sim, scenes, tsteps, times,
@@ -265,6 +266,8 @@ def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.nda
                 parts[i].append({'latent': step.latent[i], 'speed': obs.speed[i],
                                  'accel': obs.accel[i], 'command': obs.command[i],
                                  'target': target[j], 'valid': valid[j]})
+            if config.method == 'opted':
+                unlabelled.extend(parts[i][-1] for i in live)
             states += len(live)
         if config.method == 'bc':
             actions = np.zeros((len(rows), 2))     # the next step puts the ego back on its log
@@ -275,16 +278,9 @@ def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.nda
             cut = window_ends(sim.measurements, corridor_m)
     if visited:
         t0 = time.perf_counter()
-        scenes, tsteps, ego = (np.concatenate(x) for x in list(zip(*visited))[1:])
-        labels = labeller.label(scenes, tsteps, ego, times)
-        k = 0
-        filled = np.zeros(len(rows), np.int64)     # each scene's states come in step order
-        for live, *_ in visited:
-            for i in live:
-                part = parts[i][filled[i]]
-                part['target'], part['valid'] = labels.waypoints[k], labels.valid[k]
-                filled[i] += 1
-                k += 1
+        labels = labeller.label(*(np.concatenate(x) for x in zip(*visited)), times)
+        for part, target, valid in zip(unlabelled, labels.waypoints, labels.valid):
+            part['target'], part['valid'] = target, valid
         label_s += time.perf_counter() - t0
     rollouts = [episode_rollout(p) for p in parts if p]
     total = time.perf_counter() - started
