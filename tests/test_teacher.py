@@ -482,7 +482,7 @@ def test_human_regularised_ppo_pulls_the_policy_to_the_logged_actions_and_resume
     def trainer(bc_coef):
         t = PPOTrainer(Simulator(bank, 4, SimConfig(max_agents=4, max_roads=8)),
                        DenseRouteReward(), PPOConfig(num_envs=4, rollout_steps=16, minibatches=2,
-                                                     seed=3, lr=3e-3, bc_coef=bc_coef,
+                                                     epochs=2, seed=3, lr=3e-3, bc_coef=bc_coef,
                                                      bc_batch=64),
                        TeacherConfig(width=16, heads=2))
         if bc_coef:

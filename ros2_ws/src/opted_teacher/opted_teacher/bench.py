@@ -56,11 +56,16 @@ def ppo(argv=None) -> int:
                    help="the teacher network; 'puffer': the PufferDrive LSTM baseline")
     p.add_argument('--bptt-steps', type=int, default=1,
                    help='--kind puffer: back-propagation through time over this many steps')
+    p.add_argument('--epochs', type=int, default=PPOConfig.epochs,
+                   help="optimisation epochs per rollout (default: train-teacher's)")
+    p.add_argument('--minibatches', type=int, default=PPOConfig.minibatches)
     args = p.parse_args(argv)
     keep_freed_memory()
     sim = _simulator(args, args.num_envs)
     trainer = PPOTrainer(sim, DenseRouteReward(), PPOConfig(num_envs=args.num_envs,
-                                                            bptt_steps=args.bptt_steps),
+                                                            bptt_steps=args.bptt_steps,
+                                                            epochs=args.epochs,
+                                                            minibatches=args.minibatches),
                          TeacherConfig(kind=args.kind, width=args.width))
     trainer.train_iteration()                                  # compile and warm up
     start, steps = time.perf_counter(), trainer.env_steps
@@ -68,7 +73,8 @@ def ppo(argv=None) -> int:
         trainer.train_iteration()
     rate = (trainer.env_steps - steps) / (time.perf_counter() - start)
     print(f'PPO ({args.kind} teacher, width {args.width}, {sim.config.max_agents} agents / '
-          f'{sim.config.max_roads} roads, {args.num_envs} envs, {args.threads} threads'
+          f'{sim.config.max_roads} roads, {args.num_envs} envs, {args.epochs} epoch(s) of '
+          f'{args.minibatches} minibatches, {args.threads} threads'
           + (f', BPTT {args.bptt_steps} steps' if args.kind == 'puffer' else '') + '): '
           f'{rate:,.0f} env steps/s end to end')
     print(json.dumps({'ppo_env_steps_per_s': round(rate)}))

@@ -38,7 +38,8 @@ class PPOConfig:
     value_coef: float = field(default=0.5, metadata={'doc': 'value loss weight'})
     entropy_coef: float = field(default=0.001, metadata={'doc': 'entropy bonus weight'})
     lr: float = field(default=3e-4, metadata={'doc': 'Adam learning rate'})
-    epochs: int = field(default=2, metadata={'doc': 'optimisation epochs per rollout'})
+    epochs: int = field(default=1, metadata={
+        'doc': 'optimisation epochs per rollout (PufferDrive: 1; `train-teacher --epochs`)'})
     minibatches: int = field(default=4, metadata={'doc': 'minibatches per epoch'})
     max_grad_norm: float = field(default=0.5, metadata={'doc': 'gradient clip'})
     seed: int = field(default=0, metadata={'doc': 'seeds torch and numpy generators'})

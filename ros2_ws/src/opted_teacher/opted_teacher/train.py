@@ -49,8 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--max-roads', type=int, default=64, help='road-segment tokens observed')
     p.add_argument('--width', type=int, default=64)
     p.add_argument('--lr', type=float, default=3e-4)
-    p.add_argument('--epochs', type=int, default=1, help='PufferDrive uses one')
-    p.add_argument('--minibatches', type=int, default=4)
+    p.add_argument('--epochs', type=int, default=PPOConfig.epochs, help='PufferDrive uses one')
+    p.add_argument('--minibatches', type=int, default=PPOConfig.minibatches)
     p.add_argument('--entropy-coef', type=float, default=0.001)
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--random-start-s', type=float, default=0.0,
