@@ -115,22 +115,34 @@ def test_resumed_training_matches_uninterrupted_training(tmp_path):
     np.testing.assert_array_equal(straight.sim.state.ego, resumed.sim.state.ego)
 
 
-def test_update_gradients_do_not_depend_on_the_chunk_split():
-    # PPOTrainer.chunk only splits each minibatch's forward and backward passes.
-    torch.set_num_threads(1)
+def test_update_gradients_do_not_depend_on_the_chunk_split_or_the_worker_shards():
+    # PPOTrainer.chunk only splits each minibatch's forward and backward passes, and with two
+    # torch threads each pass runs in row shards on the worker threads (fused token kernels
+    # there, torch's folded path in the collecting thread), the human-regularisation term too.
     bank = pack_scenes([_accelerating_scene(), scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])
-    config = PPOConfig(num_envs=4, rollout_steps=16, minibatches=2, seed=3)
+    config = PPOConfig(num_envs=4, rollout_steps=16, minibatches=2, seed=3, bc_coef=0.5,
+                       bc_batch=16)
+    demo_sim = Simulator(bank, 4, SimConfig(max_agents=4, max_roads=8))
+    demo_obs = {k: v.clone() for k, v in obs_to_torch(demo_sim.obs).items()}
+    demo_actions = torch.linspace(-1, 1, 8).reshape(4, 2)
     runs = []
-    for chunk in (10 ** 9, 5):                       # whole minibatches of 32 rows; 5+5+...+2
+    # whole minibatches of 32 rows; 5+5+...+2; whole, in 2 shards of 16 rows
+    for chunk, threads in ((10 ** 9, 1), (5, 1), (10 ** 9, 2)):
+        torch.set_num_threads(threads)
         trainer = PPOTrainer(Simulator(bank, 4, SimConfig(max_agents=4, max_roads=8)),
                              DenseRouteReward(), config, TeacherConfig(width=16, heads=2))
-        trainer.chunk = chunk
+        trainer.chunk, trainer.min_shard_rows = chunk, 4
+        trainer.set_demonstrations(demo_obs, demo_actions)
+        assert len(trainer._shards(torch.arange(32), 1)) == threads
         runs.append((trainer, [trainer.train_iteration() for _ in range(2)]))
-    (whole, whole_stats), (split, split_stats) = runs
-    for a, b in zip(whole.model.state_dict().values(), split.model.state_dict().values()):
-        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
-    for key in ('approx_kl', 'clipfrac', 'policy_loss', 'value_loss', 'entropy'):
-        assert split_stats[-1][key] == pytest.approx(whole_stats[-1][key], rel=1e-4, abs=1e-7)
+    torch.set_num_threads(1)
+    (whole, whole_stats), *others = runs
+    for split, split_stats in others:
+        for a, b in zip(whole.model.state_dict().values(), split.model.state_dict().values()):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+        for key in ('approx_kl', 'clipfrac', 'policy_loss', 'value_loss', 'entropy', 'bc_loss'):
+            assert split_stats[-1][key] == pytest.approx(whole_stats[-1][key], rel=1e-4,
+                                                         abs=1e-7)
 
 
 def _observed_steps(envs: int, steps: int):
@@ -323,7 +335,7 @@ def _randomised(model):
 
 
 def test_the_inference_gelu_matches_torch_to_float32_rounding():
-    from opted_teacher.inference import _gelu
+    from opted_teacher.fused import _gelu
     x = np.concatenate([np.linspace(-12, 12, 4801), [-1e4, -6.0, 0.0, 1e-6, 6.0, 1e4]])
     fast = np.array([_gelu(np.float32(v)) for v in x], np.float64)
     exact = torch.nn.functional.gelu(torch.from_numpy(x)).numpy()          # float64 erf
@@ -355,7 +367,7 @@ def test_attention_inference_equals_the_module_forward():
     torch.testing.assert_close(fast_log_std, log_std)
 
 
-def test_folded_attention_equals_the_reference_forward_and_its_gradients():
+def test_folded_and_fused_attention_equal_the_reference_forward_and_its_gradients():
     import copy
     model = _randomised(build_teacher(TeacherConfig(width=32, heads=4)))
     torch.manual_seed(3)
@@ -366,25 +378,40 @@ def test_folded_attention_equals_the_reference_forward_and_its_gradients():
     obs = {'ego': torch.randn(64, 9), 'agents': torch.randn(64, 5, 7), 'agent_mask': agent_mask,
            'roads': torch.randn(64, 7, 7), 'road_type': torch.randint(-1, 10, (64, 7)),
            'road_mask': road_mask}
+    obs['agents'][:32, :, 2] = 0.0                   # (the fused kernel skips zero inputs)
     exact_model = copy.deepcopy(model).double()
     exact_obs = {k: v.double() if v.is_floating_point() else v for k, v in obs.items()}
 
-    def outputs_and_gradients(module, inputs, folded):
-        mean, _, value, _ = module(inputs, None, folded)
+    def outputs_and_gradients(module, inputs, path):
+        mean, _, value, _ = module(inputs, None, path)
         loss = (mean * torch.linspace(-1, 1, 2, dtype=mean.dtype)).sum() + value.square().sum()
         return [mean, value] + list(torch.autograd.grad(loss, list(module.parameters()),
                                                         allow_unused=True))
 
-    exact = outputs_and_gradients(exact_model, exact_obs, False)
-    reference = outputs_and_gradients(model, obs, False)
-    folded = outputs_and_gradients(model, obs, True)
-    for e, r, f in zip(exact, reference, folded):
-        if e is None:                                # log_std: not in this loss
-            assert r is None and f is None
-            continue
-        # Float32 rounding: as close to the float64 reference as the float32 reference is.
-        bound = 2 * (r.double() - e).abs().max() + 1e-6 * e.abs().max()
-        assert (f.double() - e).abs().max() <= bound
+    exact = outputs_and_gradients(exact_model, exact_obs, 'reference')
+    reference = outputs_and_gradients(model, obs, 'reference')
+    for path in ('folded', 'fused'):
+        for e, r, f in zip(exact, reference, outputs_and_gradients(model, obs, path)):
+            if e is None:                                # log_std: not in this loss
+                assert r is None and f is None
+                continue
+            # Float32 rounding: as close to the float64 reference as the float32 reference is.
+            bound = 2 * (r.double() - e).abs().max() + 1e-6 * e.abs().max()
+            assert (f.double() - e).abs().max() <= bound, path
+    with pytest.raises(ValueError, match="path must be one of .* got 'fast'"):
+        model(obs, None, 'fast')
+
+
+def test_the_fused_gelu_derivative_is_the_derivative_of_its_gelu():
+    from opted_teacher.fused import _gelu, _gelu_and_grad
+    x = np.concatenate([np.linspace(-7, 7, 2801), [-6.0, 6.0]]).astype(np.float32)
+    value, slope = np.array([_gelu_and_grad(v) for v in x]).T
+    assert np.array_equal(value, [_gelu(v) for v in x])
+    v = torch.from_numpy(x).double()
+    exact = (0.5 * (1 + torch.erf(v / np.sqrt(2))) + v * torch.exp(-v ** 2 / 2)
+             / np.sqrt(2 * np.pi)).numpy()
+    assert np.abs(slope - exact).max() < 3e-6
+    assert list(slope[-2:]) == [0.0, 1.0]
 
 
 class _ModuleTeacher:

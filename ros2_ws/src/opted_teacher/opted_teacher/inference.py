@@ -32,33 +32,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from opted_teacher.fused import _gelu
 from opted_teacher.policy import (
     AGENT_FEATURES, ROAD_FEATURES, AttentionTeacher, CrossAttention, RunningNorm,
 )
-
-
-# erf(z) ~ z P(z^2) / Q(z^2) on |z| <= 4 (|erf(z) - 1| < 2e-8 beyond): a (5, 5) rational fitted
-# here by weighted least squares on the relative error; in float32 it is within 4.3e-7 of erf.
-_ERF_P = (1.128379156e+00, 1.910448067e-01, 5.278536587e-02, 3.781334017e-03, 2.831547674e-04,
-          2.016574255e-06)
-_ERF_Q = (1.0, 5.026419170e-01, 1.143298178e-01, 1.500059231e-02, 1.162590844e-03,
-          3.765748564e-05)
-_P0, _P1, _P2, _P3, _P4, _P5 = (np.float32(c) for c in _ERF_P)
-_Q0, _Q1, _Q2, _Q3, _Q4, _Q5 = (np.float32(c) for c in _ERF_Q)
-
-
-@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
-def _gelu(v):
-    """GELU(v) = v (1 + erf(v / sqrt 2)) / 2 from the rational erf above: no exp, so a loop of
-    these vectorises (libm's erf does not). Beyond |v / sqrt 2| = 4 it is v or 0 (within 1e-7 of
-    GELU; 1 + erf there would only be float32 rounding)."""
-    z = v * np.float32(0.70710678)
-    zc = min(max(z, np.float32(-4.0)), np.float32(4.0))
-    t = zc * zc
-    num = ((((_P5 * t + _P4) * t + _P3) * t + _P2) * t + _P1) * t + _P0
-    den = ((((_Q5 * t + _Q4) * t + _Q3) * t + _Q2) * t + _Q1) * t + _Q0
-    out = np.float32(0.5) * v * (np.float32(1.0) + zc * num / den)
-    return v if z >= np.float32(4.0) else (np.float32(0.0) if z <= np.float32(-4.0) else out)
 
 
 @numba.njit(cache=True, nogil=True, fastmath={'reassoc', 'contract', 'arcp'}, error_model='numpy')

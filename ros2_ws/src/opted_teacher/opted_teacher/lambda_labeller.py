@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import threading
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Protocol, Sequence
 
@@ -29,6 +27,7 @@ from opted_teacher.labeller import (
 from opted_teacher.perception import PerceivedAgents, constant_velocity_tracks
 from opted_teacher.policy import ACTION_SCALE, AttentionTeacher
 from opted_teacher.ppo import obs_to_torch
+from opted_teacher.workers import in_worker, run_parts
 
 
 class Teacher(Protocol):
@@ -145,16 +144,12 @@ class Lambda:
             self.teacher.reset(batch)
         parts = np.array_split(np.arange(batch), self._parts(batch))
         jobs = [(source, sim_scenes[p], steps[p], ego[p]) for p in parts]
-        if len(jobs) == 1:
-            results = [self._drive(*jobs[0])]
-        else:
-            pool = _worker_pool(len(jobs))
-            results = [f.result() for f in [pool.submit(self._drive, *job) for job in jobs]]
+        results = run_parts(lambda job: self._drive(*job), jobs)
         mean0, std0, rollout, reached = (np.concatenate(r) for r in zip(*results))
         return Labels(*_resample(rollout, reached, times, self.dt), mean0, std0, rollout)
 
     def _parts(self, batch: int) -> int:
-        if not getattr(self.teacher, 'concurrent', False) or getattr(_WORKER, 'active', False):
+        if not getattr(self.teacher, 'concurrent', False) or in_worker():
             return 1                  # (a label call from a worker runs inline: no deadlock)
         if self.workers is not None:
             return max(1, min(self.workers, batch))
@@ -203,37 +198,6 @@ def _resample(rollout, reached, times, dt):
     points = (1 - w) * local[rows, lo] + w * local[rows, lo + 1]
     valid = reached[rows, lo] & (reached[rows, lo + 1] | (w[..., 0] == 0))
     return points, valid
-
-
-_POOL: tuple[ThreadPoolExecutor, int] | None = None
-_POOL_LOCK = threading.Lock()
-_WORKER = threading.local()
-
-
-def _worker_pool(workers: int) -> ThreadPoolExecutor:
-    """The process's Lambda worker threads (at least `workers`), each with one torch thread. The
-    threads are started here and the calling thread's torch thread count is put back afterwards:
-    torch.set_num_threads sets the count of the thread calling it and the default new threads
-    take, so setting 1 in each worker leaves the caller's count alone but not the default. A
-    larger pool replaces a smaller one (whose idle threads stay, calls in flight keep it)."""
-    global _POOL
-    with _POOL_LOCK:
-        if _POOL is None or _POOL[1] < workers:
-            threads = torch.get_num_threads()
-            pool = ThreadPoolExecutor(workers, thread_name_prefix='lambda')
-            started = threading.Barrier(workers)
-            for f in [pool.submit(_single_threaded, started) for _ in range(workers)]:
-                f.result()
-            torch.set_num_threads(threads)
-            _POOL = (pool, workers)
-        return _POOL[0]
-
-
-def _single_threaded(started: threading.Barrier):
-    torch.get_num_threads()     # a thread takes the default count at its first call; then 1
-    torch.set_num_threads(1)
-    _WORKER.active = True
-    started.wait(timeout=60)    # each of the pool's threads runs this once: all are started
 
 
 class TeacherLabeller:

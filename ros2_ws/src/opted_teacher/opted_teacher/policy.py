@@ -4,9 +4,11 @@
   cross-attends separately to the agent tokens and to the map tokens (masked, with a learned
   always-valid null token so empty scenes are well defined); no recurrence; a diagonal Gaussian
   head over normalised (acceleration, steering) with a learned state-independent log-std; a value
-  head. Input normalisation (running mean/std of every feature) lives inside the module. Its
-  forward folds each token MLP's last Linear into the attention (`CrossAttention.folded`, the
-  same function); `forward(..., folded=False)` is the literal form.
+  head. Input normalisation (running mean/std of every feature) lives inside the module. On a
+  thread with one torch thread its forward runs the token MLPs and attentions in numba kernels
+  (`fused.TokenPool`), elsewhere in torch with each token MLP's last Linear folded into the
+  attention (`CrossAttention.folded`); `forward(..., path='reference')` is the literal form. One
+  function (`AttentionTeacher.features`).
 - `PufferBaseline` (the PufferDrive network): per-block Linear-LayerNorm-Linear encoders, max-pool
   over partners and roads, an LSTM cell of 256 carried across steps.
 
@@ -23,9 +25,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from opted_teacher.fused import TokenPool
+
 ACTION_SCALE = (4.0, 0.25)     # m/s^2, rad per unit of normalised action
 NUM_ROAD_TYPES = 8
 EGO_FEATURES, AGENT_FEATURES, ROAD_FEATURES = 9, 7, 7
+PATHS = ('auto', 'fused', 'folded', 'reference')     # AttentionTeacher.features
 
 
 @dataclass(frozen=True)
@@ -103,18 +108,38 @@ class CrossAttention(nn.Module):
         token's probability). Per token that is two dot products of w per head instead of the
         w x w and w x 2w products (forward and backward about 2.5x faster in PPO's update).
         hidden: (B, n, w), the token MLP's features before `last`."""
-        b, n, w = hidden.shape
-        h, d = self.heads, w // self.heads
-        wk, wv = self.kv.weight[:w].view(h, d, w), self.kv.weight[w:].view(h, d, w)
-        bk, bv = self.kv.bias[:w].view(h, d), self.kv.bias[w:]
-        null = self.null.reshape(w)
-        q = self.q(query).view(b, h, d) * (1.0 / math.sqrt(d))
+        pooled, p_null = _PooledAttention.apply(hidden, *self._scores(query, last), mask)
+        return self._mix(pooled, p_null, last)
+
+    def fused(self, query, x, types, mask, encoder: nn.Sequential):
+        """folded(query, hidden, mask, encoder[-1]) with hidden = encoder[:-1](x') computed inside
+        one numba kernel pair (`fused.TokenPool`, the same function up to float32 rounding). x:
+        the normalised token inputs (B, n, f); types: (B, n) road types whose one-hot completes
+        the inputs of encoder[0], or None."""
+        first, norm, last = encoder[0], encoder[1], encoder[-1]
+        pooled, p_null = TokenPool.apply(x, types, mask, first.weight, first.bias, norm.weight,
+                                         norm.bias, norm.eps, *self._scores(query, last))
+        return self._mix(pooled, p_null, last)
+
+    def _scores(self, query, last: nn.Linear):
+        """Per head: the score vector g_h over hidden features (B, h, w), the valid tokens'
+        offset (B, h) and the null token's score (B, h) (`folded`)."""
+        w, h = last.weight.shape[0], self.heads
+        d = w // h
+        wk, bk = self.kv.weight[:w].view(h, d, w), self.kv.bias[:w].view(h, d)
+        q = self.q(query).view(-1, h, d) * (1.0 / math.sqrt(d))
         qk = torch.einsum('bhd,hdi->bhi', q, wk)          # (B, h, w): score over a token t
         shift = (q * bk).sum(-1)                            # (B, h), every token's bk term
-        pooled, p_null = _PooledAttention.apply(hidden, qk @ last.weight, shift + qk @ last.bias,
-                                                shift + qk @ null, mask)
+        return qk @ last.weight, shift + qk @ last.bias, shift + qk @ self.null.reshape(w)
+
+    def _mix(self, pooled, p_null, last: nn.Linear):
+        """The attention's output from the pooled hidden features (B, h, w) and the null token's
+        weights (B, h) (`folded`)."""
+        b, h, w = pooled.shape
+        d = w // h
+        wv, bv = self.kv.weight[w:].view(h, d, w), self.kv.bias[w:]
         p_null = p_null[..., None]                          # (B, h, 1)
-        mixed = pooled @ last.weight.t() + (1 - p_null) * last.bias + p_null * null   # m_h
+        mixed = pooled @ last.weight.t() + (1 - p_null) * last.bias + p_null * self.null.reshape(w)
         out = torch.einsum('bhi,hdi->bhd', mixed, wv).reshape(b, w) + bv
         return self.out(out)
 
@@ -182,15 +207,32 @@ class AttentionTeacher(nn.Module):
         self.agent_norm.update(obs['agents'], obs['agent_mask'])
         self.road_norm.update(obs['roads'], obs['road_mask'])
 
-    def features(self, obs, folded: bool = True):
-        """The trunk's output (B, w). folded: the cross-attentions take the token MLPs' hidden
-        features (`CrossAttention.folded`, the fast form); False: the tokens themselves
-        (`CrossAttention.forward`, the reference form)."""
+    def features(self, obs, path: str = 'auto'):
+        """The trunk's output (B, w). path: 'fused', the token MLPs and cross-attentions in numba
+        kernels on the calling thread (`CrossAttention.fused`; float32 CPU tensors, otherwise
+        'folded'); 'folded', the cross-attentions over the token MLPs' hidden features in torch
+        (`CrossAttention.folded`); 'reference', over the tokens themselves
+        (`CrossAttention.forward`); 'auto', 'fused' where the calling thread has one torch thread
+        (PPO's workers), else 'folded' (`fused` module docstring). One function, equal up to
+        float32 rounding, gradients included."""
+        if path not in PATHS:
+            raise ValueError(f"path must be one of {PATHS}, got '{path}'")
         ego = self.ego_enc(self.ego_norm(obs['ego']))
+        agent_mask, road_mask = obs['agent_mask'].bool(), obs['road_mask'].bool()
+        if path == 'auto':
+            path = 'fused' if torch.get_num_threads() == 1 else 'folded'
+        if path == 'fused' and (ego.dtype != torch.float32 or ego.device.type != 'cpu'):
+            path = 'folded'
+        if path == 'fused':
+            types = obs['road_type'].long().clamp(0, NUM_ROAD_TYPES - 1)
+            a = self.to_agents.fused(ego, self.agent_norm(obs['agents']), None, agent_mask,
+                                     self.agent_enc)
+            r = self.to_roads.fused(ego, self.road_norm(obs['roads']), types, road_mask,
+                                    self.road_enc)
+            return self.trunk(torch.cat([ego, a, r], -1))
         agents = _hidden(self.agent_enc, self.agent_norm(obs['agents']))
         roads = _hidden(self.road_enc, _road_inputs(obs, self.road_norm))
-        agent_mask, road_mask = obs['agent_mask'].bool(), obs['road_mask'].bool()
-        if folded:
+        if path == 'folded':
             a = self.to_agents.folded(ego, agents, agent_mask, self.agent_enc[-1])
             r = self.to_roads.folded(ego, roads, road_mask, self.road_enc[-1])
         else:
@@ -198,10 +240,10 @@ class AttentionTeacher(nn.Module):
             r = self.to_roads(ego, self.road_enc[-1](roads), road_mask)
         return self.trunk(torch.cat([ego, a, r], -1))
 
-    def forward(self, obs, state=None, folded: bool = True):
+    def forward(self, obs, state=None, path: str = 'auto'):
         """-> (mean (B, 2), log_std (2,), value (B,), state); state is unused (no recurrence).
-        folded: see `features`."""
-        h = self.features(obs, folded)
+        path: see `features`."""
+        h = self.features(obs, path)
         return self.mean(h), self.log_std, self.value(h).squeeze(-1), state
 
     def initial_state(self, batch: int):

@@ -25,6 +25,7 @@ from opted_sim.simulator import SimState, Simulator
 from opted_teacher.policy import (
     TeacherConfig, build_teacher, gaussian_entropy, gaussian_log_prob, save_teacher, to_physical,
 )
+from opted_teacher.workers import in_worker, run_parts
 
 
 @dataclass(frozen=True)
@@ -135,12 +136,15 @@ class PPOTrainer:
     their state per env; it is reset with the episode.
     """
 
-    # Rows per forward and backward pass of the update, not its math: a pass over a whole
-    # minibatch (2,048 rows) allocates activations of 33 MiB, which malloc maps fresh from the
-    # system every time (page faults: ~1.5x the update's time); those of 512 rows stay below
-    # 32 MiB, reused from the heap (`keep_freed_memory`; with glibc's default thresholds chunks
-    # still save most of it).
-    chunk = 512
+    # Rows per forward and backward pass of the update, not its math. In torch's token path
+    # (`policy.CrossAttention.folded`) a pass over 2,048 rows allocates activations of 33 MiB,
+    # which malloc maps fresh from the system every time (page faults: ~1.5x the update's time);
+    # those of 512 rows stay below 32 MiB, reused from the heap (`keep_freed_memory`). The fused
+    # token kernels, which the CPU update runs (`_shards`), keep no token activations, and a
+    # whole minibatch per pass is faster (update 0.35-0.37 against 0.38-0.42 s for 1,024 rows).
+    chunk = 2048
+    # Rows a worker thread takes at least (`_shards`).
+    min_shard_rows = 64
 
     def __init__(self, sim: Simulator, reward_fn: Callable, config: PPOConfig = PPOConfig(),
                  teacher: TeacherConfig = TeacherConfig(), run_dir: str | os.PathLike | None = None):
@@ -176,14 +180,56 @@ class PPOTrainer:
                              'non-empty and of one length')
         self.demonstrations = obs, actions, weights
 
-    def _bc_loss(self) -> torch.Tensor:
-        """The human-regularisation term on `bc_batch` logged states drawn with the run's rng."""
+    def _bc_backward(self, coef: float) -> float:
+        """The human-regularisation term on `bc_batch` logged states drawn with the run's rng:
+        accumulates the gradient of coef x the term (none for 0) and returns the term."""
         obs, actions, weights = self.demonstrations
         rows = torch.from_numpy(self.rng.integers(0, len(actions), self.config.bc_batch))
-        mean = self.model({k: v[rows] for k, v in obs.items()},
-                          self.model.initial_state(len(rows)))[0]
-        w = weights[rows]
-        return ((mean - actions[rows]) ** 2 * w).sum() / w.sum().clamp_min(1.0)
+        total = weights[rows].sum().clamp_min(1.0)
+
+        def terms(part):
+            with torch.set_grad_enabled(coef > 0):
+                mean = self.model({k: v[part] for k, v in obs.items()},
+                                  self.model.initial_state(len(part)))[0]
+                loss = ((mean - actions[part]) ** 2 * weights[part]).sum() / total
+            return coef * loss, loss.detach()[None]
+        return float(self._backward_in_shards(terms, rows, 1, backward=coef > 0))
+
+    def _shards(self, units: torch.Tensor, rows_per_unit: int) -> list[torch.Tensor]:
+        """Parts of `units` for the worker threads: one per torch thread of the calling thread
+        (`workers.py`), each of at least `min_shard_rows` rows; one part on a thread with one
+        torch thread."""
+        parts = min(torch.get_num_threads(), len(units) * rows_per_unit // self.min_shard_rows)
+        if parts <= 1 or in_worker():
+            return [units]
+        return list(torch.tensor_split(units, parts))
+
+    def _backward_in_shards(self, terms: Callable, units: torch.Tensor, rows_per_unit: int,
+                            backward: bool = True) -> torch.Tensor:
+        """terms(part) -> (loss, logged) over parts of `units` (`_shards`): accumulates the
+        gradient of the parts' summed loss into the parameters' .grad, in the parts' order, and
+        returns the summed logged tensors."""
+        shards = self._shards(units, rows_per_unit)
+        if len(shards) == 1:
+            loss, logged = terms(units)
+            if backward:
+                loss.backward()
+            return logged
+        params = [p for p in self.model.parameters() if p.requires_grad]
+
+        def part(units):
+            with torch.enable_grad():
+                loss, logged = terms(units)
+                if not backward:
+                    return None, logged
+                return torch.autograd.grad(loss, params, allow_unused=True), logged
+        results = run_parts(part, shards)
+        if backward:
+            for grads, _ in results:
+                for p, g in zip(params, grads):
+                    if g is not None:
+                        p.grad = g if p.grad is None else p.grad + g
+        return torch.stack([logged for _, logged in results]).sum(0)
 
     def _draw(self, count: int) -> np.ndarray:
         return self.rng.integers(0, self.sim.bank.num_scenes, count)
@@ -316,16 +362,20 @@ class PPOTrainer:
                 adv_mean, adv_std = adv[idx].mean(), adv[idx].std() + 1e-8
                 self.optimiser.zero_grad()
                 # The minibatch's losses are means over its rows: their gradient is accumulated
-                # over chunks of rows (the same sums up to float rounding; see `chunk`).
+                # over chunks of rows (the same sums up to float rounding; see `chunk`), each
+                # chunk's rows in shards on the worker threads (`_shards`).
                 sums = torch.zeros(4)     # policy loss, value loss, approx-KL, clipped ratios
-                for lo in range(0, per_mb, per_pass):
+
+                def terms(units):
+                    """The chunk part's share of the minibatch losses (its sum over rows / mb),
+                    and of the logged statistics."""
                     if seq == 1:
-                        rows = picked[lo:lo + per_pass]
+                        rows = units
                         batch = {k: v[rows] for k, v in obs.items()}
                         state = tuple(s[rows] for s in states) if recurrent else None
                         mean, log_std, value, _ = self.model(batch, state)
                     else:
-                        grid = sequences[picked[lo:lo + per_pass]]              # (k, L) rows
+                        grid = sequences[units]                                  # (k, L) rows
                         rows = grid.reshape(-1)
                         resets = torch.zeros(grid.shape, dtype=torch.bool)
                         resets[:, 1:] = ended[grid[:, :-1]]
@@ -348,21 +398,19 @@ class PPOTrainer:
                         value_loss = 0.5 * ((value - returns[rows]) ** 2).sum() / mb
                     loss = c.value_coef * value_loss if warming else \
                         policy_loss + c.value_coef * value_loss
-                    if lo == 0:
-                        entropy = gaussian_entropy(log_std, mb).mean()
-                        if not warming:
-                            loss = loss - c.entropy_coef * entropy
-                    loss.backward()
                     with torch.no_grad():
-                        sums += torch.stack([policy_loss, value_loss,
-                                             ((ratio - 1) - log_ratio).sum() / mb,
-                                             ((ratio - 1).abs() > c.clip).sum() / mb])
+                        logged = torch.stack([policy_loss, value_loss,
+                                              ((ratio - 1) - log_ratio).sum() / mb,
+                                              ((ratio - 1).abs() > c.clip).sum() / mb])
+                    return loss, logged
+
+                for lo in range(0, per_mb, per_pass):
+                    sums += self._backward_in_shards(terms, picked[lo:lo + per_pass], seq)
+                entropy = gaussian_entropy(self.model.log_std, mb).mean()
+                if not warming:
+                    (-c.entropy_coef * entropy).backward()
                 if regularise:
-                    with torch.set_grad_enabled(not warming):    # a warm-up only logs it
-                        bc_loss = self._bc_loss()
-                    if not warming:
-                        (c.bc_coef * bc_loss).backward()
-                    stats['bc_loss'].append(bc_loss.item())
+                    stats['bc_loss'].append(self._bc_backward(0.0 if warming else c.bc_coef))
                 if warming:                    # only the value head moves (Adam skips None)
                     for name, param in self.model.named_parameters():
                         if not name.startswith('value.'):
