@@ -115,6 +115,36 @@ def test_resumed_training_matches_uninterrupted_training(tmp_path):
     np.testing.assert_array_equal(straight.sim.state.ego, resumed.sim.state.ego)
 
 
+def test_annealed_learning_rate_falls_linearly_to_zero_and_resumes_on_schedule(tmp_path):
+    torch.set_num_threads(1)
+    bank = pack_scenes([_accelerating_scene()])
+    config = PPOConfig(num_envs=4, rollout_steps=8, minibatches=2, lr=1e-3, seed=3,
+                       anneal_iterations=4)
+
+    def fresh():
+        return PPOTrainer(Simulator(bank, 4, SimConfig(max_agents=4, max_roads=8)),
+                          DenseRouteReward(), config, TeacherConfig(width=16, heads=2))
+    trainer = fresh()
+    rates = [trainer.train_iteration()['lr'] for _ in range(5)]
+    assert rates == pytest.approx([1e-3, 7.5e-4, 5e-4, 2.5e-4, 0.0])
+    start = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    trainer.train_iteration()                          # lr 0: Adam moves nothing
+    for k, v in trainer.model.state_dict().items():
+        if 'norm' not in k:                            # (input statistics still update)
+            torch.testing.assert_close(v, start[k], rtol=0, atol=0)
+    interrupted = fresh()
+    interrupted.train_iteration()
+    interrupted.save(tmp_path / 'ckpt.pt')
+    resumed = fresh()
+    resumed.restore(tmp_path / 'ckpt.pt')
+    assert resumed.train_iteration()['lr'] == pytest.approx(7.5e-4)
+    constant = PPOTrainer(Simulator(bank, 4, SimConfig(max_agents=4, max_roads=8)),
+                          DenseRouteReward(), dataclasses.replace(config, anneal_iterations=0),
+                          TeacherConfig(width=16, heads=2))
+    assert 'lr' not in constant.train_iteration()            # (old runs' logs keep their columns)
+    assert constant.optimiser.param_groups[0]['lr'] == 1e-3
+
+
 def test_update_gradients_do_not_depend_on_the_chunk_split_or_the_worker_shards():
     # PPOTrainer.chunk only splits each minibatch's forward and backward passes, and with two
     # torch threads each pass runs in row shards on the worker threads (fused token kernels

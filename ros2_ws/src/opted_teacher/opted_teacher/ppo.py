@@ -82,6 +82,10 @@ class PPOConfig:
                '0: every episode starts on the log'})
     perturb_lateral_m: float = field(default=3.0, metadata={'doc': 'm, see perturb_fraction'})
     perturb_yaw_rad: float = field(default=0.25, metadata={'doc': 'rad, see perturb_fraction'})
+    anneal_iterations: int = field(default=0, metadata={
+        'doc': 'linear learning-rate annealing (cleanrl and PufferLib anneal by default): the '
+               'update of iteration i (from 0) runs at lr (1 - i / anneal_iterations), 0 from '
+               'there on; a run of N iterations sets N. 0: lr throughout'})
 
 
 def gae(rewards, values, next_values, episode_end, gamma: float, lam: float):
@@ -318,8 +322,17 @@ class PPOTrainer:
         return tuple(s * keep + f * (1 - keep) for s, f in zip(state, fresh))
 
     # ------------------------------------------------------------------------------ update
+    def learning_rate(self) -> float:
+        """The learning rate of the next update (`PPOConfig.anneal_iterations`)."""
+        c = self.config
+        if c.anneal_iterations <= 0:
+            return c.lr
+        return c.lr * max(0.0, 1.0 - self.iteration / c.anneal_iterations)
+
     def update(self, rollout) -> dict:
         c = self.config
+        for group in self.optimiser.param_groups:
+            group['lr'] = self.learning_rate()
         obs_buf, act_buf, logp_buf, val_buf, rew_buf, next_val_buf, end_buf, state_buf = rollout
         values = torch.stack(val_buf)
         adv, returns = gae(torch.stack(rew_buf), values, torch.stack(next_val_buf),
@@ -427,6 +440,8 @@ class PPOTrainer:
         out = {k: float(np.mean(v)) for k, v in stats.items()}
         out['explained_variance'] = float(1 - (returns - old_values).var() / var) if var > 0 else 0.0
         out['mean_reward'] = float(torch.stack(rew_buf).mean())
+        if c.anneal_iterations > 0:
+            out['lr'] = self.optimiser.param_groups[0]['lr']
         return out
 
     def train_iteration(self) -> dict:

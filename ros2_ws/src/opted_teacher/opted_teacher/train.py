@@ -28,11 +28,12 @@ from opted_teacher.ppo import (PPOConfig, PPOTrainer, keep_freed_memory, truncat
 SETTINGS = ('scenes', 'kind', 'reward', 'num_envs', 'rollout_steps', 'max_agents', 'max_roads',
             'width', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed', 'init_from',
             'bc_init_epochs', 'bptt_steps', 'random_start_s', 'bc_coef', 'bc_scenes',
-            'perturb_fraction', 'perturb_lateral_m', 'perturb_yaw_rad', 'goal_beyond_end_m')
+            'perturb_fraction', 'perturb_lateral_m', 'perturb_yaw_rad', 'goal_beyond_end_m',
+            'anneal_lr')
 # the settings of runs recorded before the settings existed
 IMPLIED = {'bptt_steps': 1, 'random_start_s': 0.0, 'bc_coef': 0.0, 'bc_scenes': '',
            'perturb_fraction': 0.0, 'perturb_lateral_m': 3.0, 'perturb_yaw_rad': 0.25,
-           'goal_beyond_end_m': 0.0}
+           'goal_beyond_end_m': 0.0, 'anneal_lr': False}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--max-roads', type=int, default=64, help='road-segment tokens observed')
     p.add_argument('--width', type=int, default=64)
     p.add_argument('--lr', type=float, default=3e-4)
+    p.add_argument('--anneal-lr', action='store_true',
+                   help='anneal the learning rate linearly to 0 over --iterations '
+                        '(PPOConfig.anneal_iterations)')
     p.add_argument('--epochs', type=int, default=PPOConfig.epochs, help='PufferDrive uses one')
     p.add_argument('--minibatches', type=int, default=PPOConfig.minibatches)
     p.add_argument('--entropy-coef', type=float, default=0.001)
@@ -126,7 +130,8 @@ def main(argv=None) -> int:
         minibatches=args.minibatches, entropy_coef=args.entropy_coef, seed=args.seed,
         bptt_steps=args.bptt_steps, random_start_s=args.random_start_s, bc_coef=args.bc_coef,
         perturb_fraction=args.perturb_fraction, perturb_lateral_m=args.perturb_lateral_m,
-        perturb_yaw_rad=args.perturb_yaw_rad),
+        perturb_yaw_rad=args.perturb_yaw_rad,
+        anneal_iterations=args.iterations if args.anneal_lr else 0),
         TeacherConfig(kind=args.kind, width=args.width))
     if args.bc_coef:
         from opted_teacher.bc_init import logged_demonstrations
