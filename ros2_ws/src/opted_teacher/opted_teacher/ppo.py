@@ -23,7 +23,8 @@ import torch
 
 from opted_sim.simulator import SimState, Simulator
 from opted_teacher.policy import (
-    TeacherConfig, build_teacher, gaussian_entropy, gaussian_log_prob, save_teacher, to_physical,
+    AttentionTeacher, TeacherConfig, build_teacher, gaussian_entropy, gaussian_log_prob,
+    save_teacher, to_physical,
 )
 from opted_teacher.workers import in_worker, run_parts
 
@@ -108,7 +109,7 @@ def gae(rewards, values, next_values, episode_end, gamma: float, lam: float):
 def keep_freed_memory():
     """Process-wide: glibc's malloc keeps freed memory (up to 1 GiB at the top of the heap) for
     reuse and serves blocks below 32 MiB from the heap. PPO's update frees and allocates
-    activations of a few MiB on every pass (`PPOTrainer.chunk`); with glibc's default, adaptive
+    activations of a few MiB on every pass (`PPOTrainer.pass_rows`); with glibc's default, adaptive
     thresholds many come back as fresh pages (~100k page faults, ~20 % of an update on one core).
     Call it from a training process's entry point; a no-op where the C library is not glibc."""
     import ctypes
@@ -140,13 +141,8 @@ class PPOTrainer:
     their state per env; it is reset with the episode.
     """
 
-    # Rows per forward and backward pass of the update, not its math. In torch's token path
-    # (`policy.CrossAttention.folded`) a pass over 2,048 rows allocates activations of 33 MiB,
-    # which malloc maps fresh from the system every time (page faults: ~1.5x the update's time);
-    # those of 512 rows stay below 32 MiB, reused from the heap (`keep_freed_memory`). The fused
-    # token kernels, which the CPU update runs (`_shards`), keep no token activations, and a
-    # whole minibatch per pass is faster (update 0.35-0.37 against 0.38-0.42 s for 1,024 rows).
-    chunk = 2048
+    # Rows per forward and backward pass of the update, not its math; None: `pass_rows`.
+    chunk: int | None = None
     # Rows a worker thread takes at least (`_shards`).
     min_shard_rows = 64
 
@@ -322,6 +318,20 @@ class PPOTrainer:
         return tuple(s * keep + f * (1 - keep) for s, f in zip(state, fresh))
 
     # ------------------------------------------------------------------------------ update
+    def pass_rows(self) -> int:
+        """`chunk`, or by default: in torch's token paths (`policy.CrossAttention.folded`, the
+        PufferDrive baseline) a pass over 2,048 rows allocates activations of 33 MiB, which malloc
+        maps fresh from the system every time (page faults: ~1.5x the update's time), while those
+        of 512 rows stay below 32 MiB, reused from the heap (`keep_freed_memory`): 512. The CPU
+        update of the attention teacher runs its fused token kernels (`_shards`, `policy`), which
+        keep no token activations, and a whole minibatch per pass is faster there (update
+        0.35-0.37 against 0.38-0.42 s for 1,024 rows): 2,048."""
+        if self.chunk is not None:
+            return self.chunk
+        fused = isinstance(self.model, AttentionTeacher) and \
+            next(self.model.parameters()).device.type == 'cpu'
+        return 2048 if fused else 512
+
     def learning_rate(self) -> float:
         """The learning rate of the next update (`PPOConfig.anneal_iterations`)."""
         c = self.config
@@ -365,7 +375,7 @@ class PPOTrainer:
         units = size // seq
         per_mb = units // c.minibatches
         mb = per_mb * seq
-        per_pass = max(1, self.chunk // seq)
+        per_pass = max(1, self.pass_rows() // seq)
         warming = self.iteration < c.value_warmup_iterations
         for _ in range(c.epochs):
             order = torch.from_numpy(self.rng.permutation(units))
@@ -375,7 +385,7 @@ class PPOTrainer:
                 adv_mean, adv_std = adv[idx].mean(), adv[idx].std() + 1e-8
                 self.optimiser.zero_grad()
                 # The minibatch's losses are means over its rows: their gradient is accumulated
-                # over chunks of rows (the same sums up to float rounding; see `chunk`), each
+                # over chunks of rows (the same sums up to float rounding; see `pass_rows`), each
                 # chunk's rows in shards on the worker threads (`_shards`).
                 sums = torch.zeros(4)     # policy loss, value loss, approx-KL, clipped ratios
 
