@@ -115,6 +115,28 @@ def test_resumed_training_matches_uninterrupted_training(tmp_path):
     np.testing.assert_array_equal(straight.sim.state.ego, resumed.sim.state.ego)
 
 
+def test_running_norm_tracks_the_statistics_of_every_valid_token_seen():
+    from opted_teacher.policy import RunningNorm
+    rng = np.random.default_rng(4)
+    norm = RunningNorm(3)
+    seen = []
+    for _ in range(3):
+        x = rng.normal([5.0, -40.0, 0.0], [2.0, 30.0, 1e-3], (16, 8, 3)).astype(np.float32)
+        mask = rng.random((16, 8)) < 0.4
+        norm.update(torch.from_numpy(x), torch.from_numpy(mask))
+        seen.append(x[mask])
+    norm.update(torch.zeros(4, 8, 3), torch.zeros(4, 8, dtype=torch.bool))   # nothing valid
+    everything = np.concatenate(seen).astype(np.float64)
+    # Chan et al.'s combination is exact: all valid rows at once, after the prior (count 1e-4,
+    # mean 0, variance 1) the norm starts from.
+    n0, n = 1e-4, len(everything)
+    mean = everything.mean(0) * n / (n + n0)
+    var = (n0 + n * everything.var(0) + everything.mean(0) ** 2 * n0 * n / (n + n0)) / (n + n0)
+    np.testing.assert_allclose(norm.mean.numpy(), mean, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(norm.var.numpy(), var, rtol=1e-4)
+    assert norm.count.item() == pytest.approx(n, abs=1e-3)
+
+
 def test_annealed_learning_rate_falls_linearly_to_zero_and_resumes_on_schedule(tmp_path):
     torch.set_num_threads(1)
     bank = pack_scenes([_accelerating_scene()])

@@ -261,6 +261,40 @@ def _backward(x, types, mask, first, b1, gain, bias, eps, categories, g, p, d_po
         d_bias += acc_bias
 
 
+@numba.njit(cache=True, nogil=True)
+def _moments(x, mask):
+    """Per feature of the rows of x (N, f) where mask (N,) holds: (count, mean, variance), in
+    float64, two passes (the variance from the deviations, as torch's)."""
+    n, f = x.shape
+    count = 0
+    mean = np.zeros(f)
+    for i in range(n):
+        if mask[i]:
+            count += 1
+            for a in range(f):
+                mean[a] += x[i, a]
+    var = np.zeros(f)
+    if count == 0:
+        return 0, mean, var
+    mean /= count
+    for i in range(n):
+        if mask[i]:
+            for a in range(f):
+                d = x[i, a] - mean[a]
+                var[a] += d * d
+    return count, mean, var / count
+
+
+def masked_moments(x: torch.Tensor, mask: torch.Tensor | None):
+    """(count, mean (f,), variance (f,)) float64 over the rows of x (..., f) where mask (...)
+    holds (all rows for None): `policy.RunningNorm.update`'s batch statistics in one pass of a
+    kernel, without the float64 copy and the masked gather."""
+    rows = _np(x.reshape(-1, x.shape[-1]).float())
+    keep = np.ones(len(rows), np.bool_) if mask is None else _np(mask.reshape(-1).bool())
+    count, mean, var = _moments(rows, keep)
+    return count, torch.from_numpy(mean), torch.from_numpy(var)
+
+
 def _np(t: torch.Tensor) -> np.ndarray:
     return t.detach().contiguous().numpy()
 

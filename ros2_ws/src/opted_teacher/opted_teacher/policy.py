@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from opted_teacher.fused import TokenPool
+from opted_teacher.fused import TokenPool, masked_moments
 
 ACTION_SCALE = (4.0, 0.25)     # m/s^2, rad per unit of normalised action
 NUM_ROAD_TYPES = 8
@@ -53,12 +53,10 @@ class RunningNorm(nn.Module):
 
     @torch.no_grad()
     def update(self, x: torch.Tensor, mask: torch.Tensor | None = None):
-        x = x.reshape(-1, x.shape[-1]).double()
-        if mask is not None:
-            x = x[mask.reshape(-1)]
-        if len(x) == 0:
+        n, batch_mean, batch_var = masked_moments(x.cpu(), None if mask is None else mask.cpu())
+        if n == 0:
             return
-        batch_mean, batch_var, n = x.mean(0), x.var(0, unbiased=False), len(x)
+        batch_mean, batch_var = batch_mean.to(self.mean.device), batch_var.to(self.mean.device)
         total = self.count + n
         delta = batch_mean - self.mean
         self.mean += (delta * n / total).float()
