@@ -39,15 +39,22 @@ _FAST = {'reassoc', 'contract', 'arcp'}
 
 
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
-def _gelu(v):
-    """GELU(v) = v (1 + erf(v / sqrt 2)) / 2 from the rational erf above: no exp, so a loop of
-    these vectorises (libm's erf does not). Beyond |v / sqrt 2| = 4 it is v or 0 (within 1e-7 of
-    GELU; 1 + erf there would only be float32 rounding)."""
+def _erf_parts(v):
+    """For z = v / sqrt 2: (z, z clamped to [-4, 4], its square t, P(t), Q(t))."""
     z = v * np.float32(0.70710678)
     zc = min(max(z, np.float32(-4.0)), np.float32(4.0))
     t = zc * zc
     num = ((((_P5 * t + _P4) * t + _P3) * t + _P2) * t + _P1) * t + _P0
     den = ((((_Q5 * t + _Q4) * t + _Q3) * t + _Q2) * t + _Q1) * t + _Q0
+    return z, zc, t, num, den
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _gelu(v):
+    """GELU(v) = v (1 + erf(v / sqrt 2)) / 2 from the rational erf above: no exp, so a loop of
+    these vectorises (libm's erf does not). Beyond |v / sqrt 2| = 4 it is v or 0 (within 1e-7 of
+    GELU; 1 + erf there would only be float32 rounding)."""
+    z, zc, t, num, den = _erf_parts(v)
     out = np.float32(0.5) * v * (np.float32(1.0) + zc * num / den)
     return v if z >= np.float32(4.0) else (np.float32(0.0) if z <= np.float32(-4.0) else out)
 
@@ -57,11 +64,7 @@ def _gelu_and_grad(v):
     """(`_gelu`(v), its derivative): (1 + E(z)) / 2 + v E'(z) / (2 sqrt 2), z = v / sqrt 2, with E
     the rational erf and E' its derivative (GELU' within 3e-6 of the exact one);
     (v, 1) or (0, 0) beyond |z| = 4, where `_gelu` is v or 0."""
-    z = v * np.float32(0.70710678)
-    zc = min(max(z, np.float32(-4.0)), np.float32(4.0))
-    t = zc * zc
-    num = ((((_P5 * t + _P4) * t + _P3) * t + _P2) * t + _P1) * t + _P0
-    den = ((((_Q5 * t + _Q4) * t + _Q3) * t + _Q2) * t + _Q1) * t + _Q0
+    z, zc, t, num, den = _erf_parts(v)
     d_num = (((np.float32(5.0) * _P5 * t + np.float32(4.0) * _P4) * t
               + np.float32(3.0) * _P3) * t + np.float32(2.0) * _P2) * t + _P1
     d_den = (((np.float32(5.0) * _Q5 * t + np.float32(4.0) * _Q4) * t
@@ -76,6 +79,23 @@ def _gelu_and_grad(v):
     if z <= np.float32(-4.0):
         return np.float32(0.0), np.float32(0.0)
     return out, slope
+
+
+@numba.njit(cache=True, nogil=True, inline='always', fastmath=_FAST, error_model='numpy')
+def _softmax_with_null(s, count, null):
+    """One head's softmax over the null token's score `null` and the tokens' scores s[:count]:
+    s[:count] becomes exp(s - max); returns (the null token's weight, 1 / the sum), so token k's
+    weight is s[k] times the second."""
+    top = null
+    for k in range(count):
+        top = max(top, s[k])
+    e_null = np.exp(null - top)
+    total = e_null
+    for k in range(count):
+        s[k] = np.exp(s[k] - top)
+        total += s[k]
+    inv = np.float32(1.0) / total
+    return e_null * inv, inv
 
 
 @numba.njit(cache=True, nogil=True, inline='always', fastmath=_FAST, error_model='numpy')
@@ -149,16 +169,7 @@ def _forward(x, types, mask, first, b1, gain, bias, eps, categories, g, c_real, 
             idx[count] = j
             count += 1
         for h in range(heads):
-            top = c_null[i, h]
-            for k in range(count):
-                top = max(top, s[h, k])
-            e_null = np.exp(c_null[i, h] - top)
-            total = e_null
-            for k in range(count):
-                s[h, k] = np.exp(s[h, k] - top)
-                total += s[h, k]
-            inv = np.float32(1.0) / total
-            p[i, h, 0] = e_null * inv
+            p[i, h, 0], inv = _softmax_with_null(s[h], count, c_null[i, h])
             for c in range(w):
                 pooled[i, h, c] = 0.0
             for k in range(count):

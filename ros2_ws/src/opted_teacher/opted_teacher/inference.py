@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from opted_teacher.fused import _gelu
+from opted_teacher.fused import _gelu, _softmax_with_null
 from opted_teacher.policy import (
     AGENT_FEATURES, ROAD_FEATURES, AttentionTeacher, CrossAttention, RunningNorm,
 )
@@ -84,17 +84,7 @@ def _attend(x, types, mask, root, first, bias, eps, categories, g, pooled, p_nul
                 s[h, count] = score
             count += 1
         for h in range(heads):
-            null = g[i, h, w + 1]
-            top = null
-            for k in range(count):
-                top = max(top, s[h, k])
-            e_null = np.exp(null - top)
-            total = e_null
-            for k in range(count):
-                s[h, k] = np.exp(s[h, k] - top)
-                total += s[h, k]
-            inv = np.float32(1.0) / total
-            p_null[i, h] = e_null * inv
+            p_null[i, h], inv = _softmax_with_null(s[h], count, g[i, h, w + 1])
             for c in range(w):
                 acc[c] = 0.0
             for k in range(count):
