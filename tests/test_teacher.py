@@ -672,3 +672,30 @@ def test_bench_label_prints_its_rate_as_the_last_json_line(capsys):
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out['labels_per_s_k40'] > 0 and out['workers'] == 1 and out['batch'] == 8
     assert (out['max_agents'], out['max_roads']) == (32, 64)        # the shipped teacher's
+
+
+def test_a_teacher_trained_with_resampled_goals_labels_with_them(tmp_path):
+    """train-teacher --long-scene-s 0: every scene's route goal is the log position 4 s ahead
+    (the paper's camera-domain teacher). The checkpoint records it, so Lambda places the goal of
+    a state at log step 10 at step 50, where a teacher trained with the default (one goal at the
+    end of a 9.1 s log) gets the log's last step; a resumed run may not change it."""
+    from opted_sim.bank import pack_scenes
+    from opted_sim.scenes.sources import load_scene_set
+    from opted_teacher import train
+    from opted_teacher.lambda_labeller import lambda_from_checkpoint
+    bank = pack_scenes(load_scene_set('gen:target:2'))
+    goals = {}
+    for name, extra in (('resampled', ['--long-scene-s', '0']), ('default', [])):
+        run = tmp_path / name
+        assert train.main(['--run-dir', str(run), '--scenes', 'gen:target:2', '--iterations', '1',
+                           '--num-envs', '4', '--rollout-steps', '4', '--threads', '1',
+                           *extra]) == 0
+        sim = lambda_from_checkpoint(run / 'teacher.pt', bank).base
+        scenes, steps = np.array([0]), np.array([10])
+        sim.set_ego_state(np.array([0]), scenes, steps, sim.log_ego_state(scenes, steps))
+        goals[name] = int(sim.state.goal_step[0])
+    assert bank.num_steps[0] == 91
+    assert goals == {'resampled': 50, 'default': 90}
+    assert train.main(['--run-dir', str(tmp_path / 'resampled'), '--scenes', 'gen:target:2',
+                       '--iterations', '2', '--num-envs', '4', '--rollout-steps', '4',
+                       '--threads', '1']) == 2

@@ -102,38 +102,67 @@ def _softmax_with_null(s, count, null):
 def _token(x, row, first, b1, gain, bias, eps, z_hat, u, slope):
     """One token's features: x (f,) normalised inputs, `row` the one-hot's row of first (f + C, w)
     or -1. Writes z_hat (the normalised z), u = GELU(y) and, if slope has w entries, GELU'(y);
-    returns 1 / sqrt(var z + eps)."""
-    w = first.shape[1]
-    for c in range(w):
-        z_hat[c] = b1[c]
+    returns 1 / sqrt(var z + eps). Each step is a loop in a function of its own, which LLVM
+    vectorises; inlined into the kernels' token loops the GELU loop cost ~4x its own time (256
+    states of 64 roads, best of 30: forward 2.8 against 3.2 ms, backward 4.5 against 4.7)."""
+    _linear(x, row, first, b1, z_hat)
+    inv_std = _normalise(z_hat, eps)
+    for c in range(z_hat.shape[0]):
+        u[c] = gain[c] * z_hat[c] + bias[c]
+    if slope.shape[0] == z_hat.shape[0]:
+        _gelu_and_grad_of(u, slope)
+    else:
+        _gelu_of(u)
+    return inv_std
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model='numpy')
+def _linear(x, row, first, b1, z):
+    """z = b1 + first[row] (row >= 0) + x first[:f] (w,)."""
+    for c in range(z.shape[0]):
+        z[c] = b1[c]
     if row >= 0:
-        for c in range(w):
-            z_hat[c] += first[row, c]
+        for c in range(z.shape[0]):
+            z[c] += first[row, c]
     for a in range(x.shape[0]):
         xa = x[a]
         if xa == 0.0:
             continue
-        for c in range(w):
-            z_hat[c] += xa * first[a, c]
+        for c in range(z.shape[0]):
+            z[c] += xa * first[a, c]
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model='numpy')
+def _normalise(z, eps):
+    """z -> (z - mean z) / sqrt(var z + eps) in place; returns 1 / sqrt(var z + eps)."""
+    w = z.shape[0]
+    inv_w = np.float32(1.0) / np.float32(w)      # (an int divisor would promote to float64)
     mean = np.float32(0.0)
     for c in range(w):
-        mean += z_hat[c]
-    inv_w = np.float32(1.0) / np.float32(w)      # (an int divisor would promote to float64)
+        mean += z[c]
     mean *= inv_w
     var = np.float32(0.0)
     for c in range(w):
-        z_hat[c] -= mean
-        var += z_hat[c] * z_hat[c]
+        z[c] -= mean
+        var += z[c] * z[c]
     inv_std = np.float32(1.0) / np.sqrt(var * inv_w + eps)
-    if slope.shape[0] == w:
-        for c in range(w):
-            z_hat[c] *= inv_std
-            u[c], slope[c] = _gelu_and_grad(gain[c] * z_hat[c] + bias[c])
-    else:
-        for c in range(w):
-            z_hat[c] *= inv_std
-            u[c] = _gelu(gain[c] * z_hat[c] + bias[c])
+    for c in range(w):
+        z[c] *= inv_std
     return inv_std
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model='numpy')
+def _gelu_of(u):
+    """u -> `_gelu`(u) in place."""
+    for c in range(u.shape[0]):
+        u[c] = _gelu(u[c])
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model='numpy')
+def _gelu_and_grad_of(u, slope):
+    """u -> `_gelu`(u) in place, slope = its derivative there."""
+    for c in range(u.shape[0]):
+        u[c], slope[c] = _gelu_and_grad(u[c])
 
 
 @numba.njit(cache=True, nogil=True, inline='always')

@@ -226,7 +226,8 @@ def teacher_sim_config(payload: dict, max_agents: int = 63, max_roads: int = 200
     sim = payload.get('sim_config', {})
     return SimConfig(max_agents=int(sim.get('max_agents', max_agents)),
                      max_roads=int(sim.get('max_roads', max_roads)),
-                     goal_beyond_end_m=float(sim.get('goal_beyond_end_m', 0.0)))
+                     goal_beyond_end_m=float(sim.get('goal_beyond_end_m', 0.0)),
+                     long_scene_s=float(sim.get('long_scene_s', SimConfig.long_scene_s)))
 
 
 def lambda_from_checkpoint(path, bank, horizon_steps: int = 40,

@@ -29,11 +29,11 @@ SETTINGS = ('scenes', 'kind', 'reward', 'num_envs', 'rollout_steps', 'max_agents
             'width', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed', 'init_from',
             'bc_init_epochs', 'bptt_steps', 'random_start_s', 'bc_coef', 'bc_scenes',
             'perturb_fraction', 'perturb_lateral_m', 'perturb_yaw_rad', 'goal_beyond_end_m',
-            'anneal_lr')
+            'anneal_lr', 'long_scene_s')
 # the settings of runs recorded before the settings existed
 IMPLIED = {'bptt_steps': 1, 'random_start_s': 0.0, 'bc_coef': 0.0, 'bc_scenes': '',
            'perturb_fraction': 0.0, 'perturb_lateral_m': 3.0, 'perturb_yaw_rad': 0.25,
-           'goal_beyond_end_m': 0.0, 'anneal_lr': False}
+           'goal_beyond_end_m': 0.0, 'anneal_lr': False, 'long_scene_s': SimConfig.long_scene_s}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -83,6 +83,12 @@ def build_parser() -> argparse.ArgumentParser:
                         'far past it, so the goal no longer says where the human stopped and '
                         'the teacher has no place to park (recorded in the checkpoint; Lambda '
                         'and evaluate use it)')
+    p.add_argument('--long-scene-s', type=float, default=SimConfig.long_scene_s,
+                   help='SimConfig.long_scene_s: scenes longer than this have a route goal the log '
+                        'position 4 s ahead, resampled every 4 s (the paper\'s camera-domain '
+                        'teacher, on 20 s scenes); shorter ones one goal, the log\'s end (its '
+                        'WOMD setting). 0: every scene resamples. Recorded in the checkpoint; '
+                        'Lambda and evaluate use it')
     p.add_argument('--checkpoint-every', type=int, default=10, help='iterations')
     p.add_argument('--threads', type=int, default=2, help='torch threads')
     return p
@@ -122,7 +128,8 @@ def main(argv=None) -> int:
     # Cell lists only as long as the observation needs: memory scales with them.
     bank = pack_scenes(scenes, BankConfig(cell_segments=max(args.max_roads, 16)))
     sim_config = SimConfig(max_agents=args.max_agents, max_roads=args.max_roads,
-                           goal_beyond_end_m=args.goal_beyond_end_m)
+                           goal_beyond_end_m=args.goal_beyond_end_m,
+                           long_scene_s=args.long_scene_s)
     sim = Simulator(bank, args.num_envs, sim_config)
     reward = DenseRouteReward() if args.reward == 'dense' else SparseGoalReward()
     trainer = PPOTrainer(sim, reward, PPOConfig(
@@ -163,7 +170,8 @@ def main(argv=None) -> int:
         del obs, actions
         trainer.reset_envs(np.arange(args.num_envs))
     extra = {'sim_config': {'max_agents': args.max_agents, 'max_roads': args.max_roads,
-                            'goal_beyond_end_m': args.goal_beyond_end_m},
+                            'goal_beyond_end_m': args.goal_beyond_end_m,
+                            'long_scene_s': args.long_scene_s},
              'trained_on': args.scenes, 'reward': args.reward}
     from tqdm import tqdm
     bar = tqdm(total=args.iterations, initial=trainer.iteration, unit='it', desc='ppo')
