@@ -163,7 +163,10 @@ def table1(argv=None) -> int:
     goal = (f", Lambda's goal {args.label_goal_beyond_m:g} m past the log's end"
             if args.label_goal_beyond_m else '')
     teacher = f', labeller {args.teacher}' if args.teacher else ''
-    header = (f'# Table I analogue: camera students on held-out real scenes ({args.eval_scenes})\n\n'
+    # Scored on the fine-tuning scenes themselves (comparing labellers): not held out.
+    where = 'their fine-tuning scenes' if args.eval_scenes == args.scenes else \
+        'held-out real scenes'
+    header = (f'# Table I analogue: camera students on {where} ({args.eval_scenes})\n\n'
               f'Command: `{command.strip()}`  \nCommit: {_commit()}  \nWall time of this '
               f'invocation: {wall:.0f} s (2 CPU cores; finished runs are reused)  \n'
               f'Fine-tuning: {args.scenes}, {args.epochs} epochs, {args.scenes_per_iteration} '
