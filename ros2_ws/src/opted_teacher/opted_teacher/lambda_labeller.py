@@ -220,14 +220,24 @@ class TeacherLabeller:
         return LabelBatch(labels.waypoints, labels.valid, labels.action_mean, labels.action_std)
 
 
+# The simulator settings a teacher checkpoint records (`train-teacher`) and is driven with.
+RECORDED_SIM_SETTINGS = ('max_agents', 'max_roads', 'goal_beyond_end_m', 'long_scene_s')
+
+
+def recorded_sim_config(config: SimConfig) -> dict:
+    """The `sim_config` entry of a teacher checkpoint trained in `config`."""
+    return {name: getattr(config, name) for name in RECORDED_SIM_SETTINGS}
+
+
 def teacher_sim_config(payload: dict, max_agents: int = 63, max_roads: int = 200) -> SimConfig:
-    """The simulator settings a teacher checkpoint was trained with (its observation size); the
-    defaults stand where the checkpoint does not record them."""
+    """The simulator settings a teacher checkpoint was trained with (`recorded_sim_config`); where
+    it does not record one, SimConfig's default stands, and for its observation size the one given
+    here (that of checkpoints from before it was recorded)."""
     sim = payload.get('sim_config', {})
-    return SimConfig(max_agents=int(sim.get('max_agents', max_agents)),
-                     max_roads=int(sim.get('max_roads', max_roads)),
-                     goal_beyond_end_m=float(sim.get('goal_beyond_end_m', 0.0)),
-                     long_scene_s=float(sim.get('long_scene_s', SimConfig.long_scene_s)))
+    config = SimConfig(max_agents=max_agents, max_roads=max_roads)
+    return dataclasses.replace(config, **{
+        name: type(getattr(config, name))(sim[name]) for name in RECORDED_SIM_SETTINGS
+        if name in sim})
 
 
 def lambda_from_checkpoint(path, bank, horizon_steps: int = 40,

@@ -21,6 +21,7 @@ from opted_sim.rewards import DenseRouteReward, SparseGoalReward
 from opted_sim.run_folder import pin_settings, save_figure
 from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig, Simulator
+from opted_teacher.lambda_labeller import recorded_sim_config
 from opted_teacher.policy import TeacherConfig, load_teacher, save_teacher
 from opted_teacher.ppo import (PPOConfig, PPOTrainer, keep_freed_memory, truncate_log,
                                write_log_row)
@@ -169,10 +170,8 @@ def main(argv=None) -> int:
               + ', '.join(f'{x:.4f}' for x in losses))
         del obs, actions
         trainer.reset_envs(np.arange(args.num_envs))
-    extra = {'sim_config': {'max_agents': args.max_agents, 'max_roads': args.max_roads,
-                            'goal_beyond_end_m': args.goal_beyond_end_m,
-                            'long_scene_s': args.long_scene_s},
-             'trained_on': args.scenes, 'reward': args.reward}
+    extra = {'sim_config': recorded_sim_config(sim_config), 'trained_on': args.scenes,
+             'reward': args.reward}
     from tqdm import tqdm
     bar = tqdm(total=args.iterations, initial=trainer.iteration, unit='it', desc='ppo')
     started = time.perf_counter()
