@@ -128,6 +128,9 @@ def main(argv=None) -> int:
     scenes = load_scene_set(args.scenes, progress=True)
     # Cell lists only as long as the observation needs: memory scales with them.
     bank = pack_scenes(scenes, BankConfig(cell_segments=max(args.max_roads, 16)))
+    # The bank holds everything the run reads; the scene objects would stay in memory for the
+    # whole run (about 0.2 GB per 1,000 generated scenes, beside the bank's 1.1 GB).
+    del scenes
     sim_config = SimConfig(max_agents=args.max_agents, max_roads=args.max_roads,
                            goal_beyond_end_m=args.goal_beyond_end_m,
                            long_scene_s=args.long_scene_s)
