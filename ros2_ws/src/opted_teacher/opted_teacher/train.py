@@ -129,7 +129,7 @@ def main(argv=None) -> int:
     # Cell lists only as long as the observation needs: memory scales with them.
     bank = pack_scenes(scenes, BankConfig(cell_segments=max(args.max_roads, 16)))
     # The bank holds everything the run reads; the scene objects would stay in memory for the
-    # whole run (about 0.2 GB per 1,000 generated scenes, beside the bank's 1.1 GB).
+    # whole run (about 0.2 GB per 1,000 generated scenes, beside the bank's 0.65 GB of arrays).
     del scenes
     sim_config = SimConfig(max_agents=args.max_agents, max_roads=args.max_roads,
                            goal_beyond_end_m=args.goal_beyond_end_m,
