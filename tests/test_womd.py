@@ -134,6 +134,21 @@ def test_held_out_split_is_fixed_and_disjoint():
         womd_files(DATA, 'validation')
 
 
+def test_fit_and_val_divide_the_train_split_by_map():
+    from opted_sim.scenes.sources import load_scene_set
+    from opted_sim.scenes.splits import womd_files, womd_train_part
+    fit, val = womd_files(DATA, 'fit'), womd_files(DATA, 'val')
+    assert set(fit).isdisjoint(val) and sorted(fit + val) == womd_files(DATA, 'train')
+    assert 0.1 < len(val) / len(fit + val) < 0.4
+    with pytest.raises(ValueError, match='in the test split'):
+        womd_train_part(womd_files(DATA, 'test')[0])
+    maps = {part: {s.scene_id.split('#')[0] for s in load_scene_set(f'womd:{part}')}
+            for part in ('fit', 'val', 'test')}
+    assert not (maps['fit'] & maps['val'] or maps['val'] & maps['test'])
+    every = {s.scene_id for s in load_scene_set('womd:train')}
+    assert {s.scene_id for s in load_scene_set('womd:fit+womd:val')} == every
+
+
 def test_a_split_subset_is_evenly_spaced_fixed_and_checked():
     from opted_sim.scenes.sources import load_scene_set
     every = [s.scene_id for s in load_scene_set('womd:test')]

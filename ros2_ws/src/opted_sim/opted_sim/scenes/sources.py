@@ -1,6 +1,8 @@
 """Named scene sets, so every command takes the same `--scenes` specification.
 
   womd:train | womd:test | womd:all     the shipped real scenes (data/womd), by the fixed split
+  womd:fit | womd:val                   the two map-disjoint parts of womd:train (choose settings
+                                         by fine-tuning on fit and scoring on val; see splits.py)
   womd:<split>:<count>                   `count` ego-episodes of the split, evenly spaced over its
                                          sorted episodes (a fixed subset for short runs)
   gen:<domain>:<count>[:<seed>]         a generated corpus (cached under the scene cache)
@@ -15,7 +17,7 @@ from pathlib import Path
 
 from opted_sim.paths import repo_root
 from opted_sim.scenes.model import Scene
-from opted_sim.scenes.splits import womd_files
+from opted_sim.scenes.splits import SPLITS, womd_files
 from opted_sim.scenes.womd import load_womd_dir
 
 REPO = repo_root()
@@ -27,7 +29,7 @@ def load_scene_set(spec: str, cache_dir: str | os.PathLike | None = None,
     scenes: list[Scene] = []
     for part in spec.split('+'):
         fields = part.strip().split(':')
-        if fields[0] == 'womd' and len(fields) in (2, 3) and fields[1] in ('train', 'test', 'all'):
+        if fields[0] == 'womd' and len(fields) in (2, 3) and fields[1] in (*SPLITS, 'all'):
             names = None if fields[1] == 'all' else womd_files(WOMD_DIR, fields[1])
             episodes = load_womd_dir(WOMD_DIR, names=names)
             if len(fields) == 3:
@@ -42,8 +44,8 @@ def load_scene_set(spec: str, cache_dir: str | os.PathLike | None = None,
             scenes += generator.generate_corpus(fields[1], count, seed,
                                                 cache_dir or store.default_cache_dir(), progress)
         else:
-            raise ValueError(f"scene set '{part}': expected womd:train|test|all[:<count>] or "
-                             f"gen:<domain>:<count>[:<seed>]")
+            raise ValueError(f"scene set '{part}': expected womd:train|test|fit|val|all[:<count>]"
+                             f" or gen:<domain>:<count>[:<seed>]")
     if not scenes:
         raise ValueError(f"scene set '{spec}' is empty")
     return scenes

@@ -3,23 +3,42 @@
 WOMD: a file belongs to the test split when the first byte of the sha256 of its name, modulo 10, is
 below 4 (nominally 40 % of the files; 14 of the 42 shipped ones), independent of their order, so every
 ego-episode of one map stays in one split.
+
+The train split divides again, by the second byte of the same digest, into `fit` and `val`
+(byte modulo 10 below 2: `val`, nominally 20 % of the train files; 9 of the 28 shipped ones, 39
+of their 108 ego-episodes). `val` is where the camera fine-tunes' settings (labeller, schedule)
+are chosen: fine-tune on `fit`, score on `val`, both disjoint from `test` and from each other by
+map. Scoring a fine-tune on its own training episodes favours whatever fits those episodes best.
 """
 from __future__ import annotations
 
 import hashlib
 from pathlib import Path
 
-SPLITS = ('train', 'test')
+SPLITS = ('train', 'test', 'fit', 'val')
+
+
+def _digest(file_name: str) -> bytes:
+    return hashlib.sha256(Path(file_name).name.encode()).digest()
 
 
 def womd_split(file_name: str) -> str:
-    digest = hashlib.sha256(Path(file_name).name.encode()).digest()
-    return 'test' if digest[0] % 10 < 4 else 'train'
+    """'train' or 'test', by the file's name only."""
+    return 'test' if _digest(file_name)[0] % 10 < 4 else 'train'
+
+
+def womd_train_part(file_name: str) -> str:
+    """'fit' or 'val' for a file of the train split."""
+    if womd_split(file_name) != 'train':
+        raise ValueError(f"'{Path(file_name).name}' is in the test split, not in fit or val")
+    return 'val' if _digest(file_name)[1] % 10 < 2 else 'fit'
 
 
 def womd_files(folder: str | Path, split: str) -> list[str]:
-    """Names of the `*.json.gz` files of `folder` in `split`, sorted."""
+    """Names of the `*.json.gz` files of `folder` in `split` (fit and val: parts of train), sorted."""
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got '{split}'")
     names = sorted(p.name for p in Path(folder).glob('*.json.gz'))
+    if split in ('fit', 'val'):
+        return [n for n in names if womd_split(n) == 'train' and womd_train_part(n) == split]
     return [n for n in names if womd_split(n) == split]
