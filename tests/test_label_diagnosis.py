@@ -5,7 +5,8 @@ from helpers import parked_car_loop
 
 from opted_sim.render.rasterizer import Rasterizer
 from opted_student.driver import CameraStudentDriver
-from opted_trainer.label_diagnosis import VisitedStates, implied_accel, label_rows, visit_and_label
+from opted_trainer.label_diagnosis import (VisitedStates, implied_accel, label_rows,
+                                           labels_against_log, visit_and_label)
 from opted_trainer.opted import OptedConfig, collect
 
 TIMES = np.array([0.5, 1.0, 1.5])
@@ -58,3 +59,32 @@ def test_visited_states_are_the_collected_ones_with_their_goal_distance():
     # on its log at 8 m/s the log-replaying teacher keeps the pace
     assert implied_accel(states.label, states.speed, states.times)[0] == pytest.approx(0.0,
                                                                                       abs=0.5)
+
+
+class _Braking:
+    """A teacher that brakes at a constant 2 m/s^2, straight ahead."""
+
+    def act(self, sim):
+        mean = np.tile([-2.0, 0.0], (sim.num_envs, 1))
+        return mean, np.full_like(mean, 1e-3)
+
+
+def test_labels_against_the_log_are_zero_for_the_log_and_hand_computed_for_a_braking_teacher():
+    """Log at 8 m/s along x. Replaying it labels the log itself; braking at 2 m/s^2 from 8 m/s
+    lags it by t^2 at each waypoint time t (16 m at 4 s, half the log's 32 m)."""
+    from hand_scenes import scene_with
+    from opted_sim.bank import pack_scenes
+    from opted_sim.simulator import Simulator
+    from opted_teacher.lambda_labeller import Lambda, LogReplayTeacher
+    from opted_trainer.opted import horizon_weights
+    bank = pack_scenes([scene_with([], ego_speed=8.0, steps=81)])
+    times = np.arange(1, 9) * 0.5
+    alpha = horizon_weights(times, 2.0, 2.0)
+    replay = labels_against_log(Lambda(Simulator(bank, 1), LogReplayTeacher(), 40), times, alpha)
+    assert replay['states'] == 3                       # log steps 10, 20, 30 leave 4 s of log
+    assert replay['l1_m'] < 0.05 and replay['pace_last'] == pytest.approx(1.0, abs=0.01)
+    braking = labels_against_log(Lambda(Simulator(bank, 1), _Braking(), 40), times, alpha)
+    assert braking['l1_m'] == pytest.approx(float(alpha @ times ** 2), rel=0.05)
+    assert braking['dx_last_m'] == pytest.approx(16.0, rel=0.05)
+    assert braking['dy_last_m'] < 0.05
+    assert braking['pace_last'] == pytest.approx(0.5, rel=0.05)

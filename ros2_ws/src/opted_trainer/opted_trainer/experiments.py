@@ -16,6 +16,7 @@ resume when the command is re-run.
 - teacher: the teacher's labels driven through Lambda + MPC against its native actions.
 - controller: the VaVAM-like student before and after OPTED, with and without the friction circle.
 - labels: what Lambda tells a student at the states it visits, by distance to the route goal.
+- label-gap: how far Lambda's labels lie from the log's own continuation at the log's states.
 """
 from __future__ import annotations
 
@@ -429,6 +430,51 @@ def labels_experiment(argv=None) -> int:
     return 0
 
 
+def label_gap_experiment(argv=None) -> int:
+    import numpy as np
+
+    from opted_trainer import label_diagnosis as diag
+    p = argparse.ArgumentParser(prog='opted experiment label-gap',
+                                description="Lambda's labels against the log's continuation at "
+                                            "the log's states, per teacher and scene set")
+    p.add_argument('--teachers', default=str(SHIPPED_TEACHER), help='comma-separated checkpoints')
+    p.add_argument('--scenes', default='womd:train,gen:target:200',
+                   help='comma-separated scene sets, one row per teacher each')
+    p.add_argument('--student', default='ltf',
+                   help=f'whose waypoint times and loss weights (one of {sorted(STUDENTS)})')
+    p.add_argument('--stride', type=int, default=10, help='log steps between labelled states')
+    p.add_argument('--out', default='label-diagnosis/label-gap')
+    args = p.parse_args(argv)
+    from opted_sim.scenes.sources import load_scene_set
+    from opted_student.models import load_student
+    from opted_teacher.lambda_labeller import lambda_from_checkpoint
+    from opted_trainer.opted import OptedConfig, horizon_weights
+    torch.set_num_threads(1)
+    started = time.perf_counter()
+    times = np.asarray(load_student(STUDENTS[args.student])[0].config.times, np.float64)
+    config = OptedConfig()
+    alpha = horizon_weights(times, config.consumed_s, config.consumed_weight)
+    rows = {}
+    for spec in args.scenes.split(','):
+        bank = pack_scenes(load_scene_set(spec))
+        for teacher in args.teachers.split(','):
+            labeller = lambda_from_checkpoint(teacher, bank, config.label_horizon_steps)
+            rows[f'{spec}: {Path(teacher).name}'] = diag.labels_against_log(
+                labeller, times, alpha, args.stride)
+    columns = [metrics.Column('states', 'States', 1.0, 0),
+               metrics.Column('l1_m', 'Weighted L1 to the log (m)', 1.0, 2),
+               metrics.Column('dx_last_m', f'Median |dx| at {times[-1]:g} s (m)', 1.0, 2),
+               metrics.Column('dy_last_m', f'Median |dy| at {times[-1]:g} s (m)', 1.0, 2),
+               metrics.Column('pace_last', f'Median x label / x log at {times[-1]:g} s', 1.0, 2)]
+    _write_table(args.out, "Lambda's labels against the log's continuation at the log's states",
+                 argv, 'label-gap', rows, started,
+                 f"Waypoint times and alpha_k of the {args.student} student; every {args.stride}th "
+                 "log step whose horizon stays in the log; the ego on its logged state. The "
+                 "weighted L1 is Eq. 3's figure between the teacher's label and the log.",
+                 columns, first='Scenes: teacher')
+    return 0
+
+
 def controller_experiment(argv=None) -> int:
     p = argparse.ArgumentParser(prog='opted experiment controller',
                                 description='VaVAM-like student before and after OPTED, driven '
@@ -701,7 +747,7 @@ def table3(argv=None) -> int:
 
 EXPERIMENTS = {'table1': table1, 'table3': table3, 'sample-efficiency': sample_efficiency,
                'teacher': teacher_experiment, 'controller': controller_experiment,
-               'labels': labels_experiment}
+               'labels': labels_experiment, 'label-gap': label_gap_experiment}
 
 
 def main(argv=None) -> int:

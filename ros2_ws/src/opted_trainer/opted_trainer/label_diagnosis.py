@@ -99,3 +99,38 @@ def label_rows(states: VisitedStates, scored_only: bool = True, min_speed: float
                       'brake_share': float(np.mean(accel[m] < brake_mps2)) if n else float('nan'),
                       'median_pace': float(np.median(pace[m])) if n else float('nan')}
     return rows
+
+
+def labels_against_log(labeller, times: np.ndarray, alpha: np.ndarray, stride: int = 10,
+                       first: int = 10) -> dict[str, float]:
+    """How far Lambda's labels lie from the log's own continuation at the log's states.
+
+    At every `stride`-th log step from `first` of each scene of the labeller's bank that leaves the
+    whole horizon `times` (H,) s inside the log, the ego is put on its logged state and labelled.
+    Returns: states; l1_m, the alpha-weighted (H,) L1 (|dx| + |dy|, metres) between label and log
+    over the waypoints valid in both, the figure Eq. 3 trains on; dx_last_m and dy_last_m, the
+    median absolute longitudinal and lateral gaps at the last waypoint; pace_last, the median of
+    the label's x over the log's at the last waypoint (1: the log's pace). A student that sees
+    what the log's driver saw can fit the log; how far the teacher's labels lie from it, and how
+    little of that gap the decoder closes (`finetune`'s loss_last), says how much of what the
+    teacher decides its input does not show."""
+    from opted_student.data import logged_continuation
+    bank = labeller.base.bank
+    horizon = int(np.ceil(times[-1] / labeller.dt))
+    rows = [(s, t) for s in range(bank.num_scenes)
+            for t in range(first, int(bank.num_steps[s]) - horizon - 1, stride)]
+    if not rows:
+        raise ValueError(f'labels_against_log: no scene is longer than {first + horizon + 1} steps')
+    scenes, steps = (np.array(c, np.int64) for c in zip(*rows))
+    sim = labeller.base
+    ego = sim.log_ego_state(scenes, steps)
+    log, log_valid = logged_continuation(bank, sim, scenes, steps, times, ego)
+    labels = labeller.label(scenes, steps, ego, times)
+    weights = alpha[None] * (labels.valid & log_valid)
+    gap = np.abs(labels.waypoints - log)
+    return {'states': float(len(rows)),
+            'l1_m': float((gap.sum(-1) * weights).sum() / weights.sum()),
+            'dx_last_m': float(np.median(gap[:, -1, 0])),
+            'dy_last_m': float(np.median(gap[:, -1, 1])),
+            'pace_last': float(np.median(labels.waypoints[:, -1, 0]
+                                         / np.maximum(log[:, -1, 0], 1.0)))}
