@@ -35,7 +35,7 @@ def womd_train_part(file_name: str) -> str:
 
 
 def womd_files(folder: str | Path, split: str) -> list[str]:
-    """Names of the `*.json.gz` files of `folder` in `split` (fit and val: parts of train), sorted."""
+    """Names of the `*.json.gz` files of `folder` in `split` (fit, val: parts of train), sorted."""
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got '{split}'")
     names = sorted(p.name for p in Path(folder).glob('*.json.gz'))
