@@ -98,6 +98,39 @@ def test_one_small_iteration_improves_the_decoder_on_its_own_buffer():
     assert float(trainer.buffer.rollouts[0]['speed'][0]) == pytest.approx(8.0, abs=0.1)
 
 
+def test_train_backbone_keeps_the_frames_and_trains_every_parameter(tmp_path):
+    """With `train_backbone` the buffer keeps each state's rendered frames, the backbone moves,
+    and the loss on the buffer (re-encoded) falls; a restart from the checkpoint keeps them."""
+    torch.manual_seed(0)
+    scenes = [dataclasses.replace(scene_with([], ego_speed=s, steps=21), scene_id=f'bb#{s}')
+              for s in (4.0, 8.0)]
+    bank = pack_scenes(scenes)
+    cam = CameraSpec(width_px=64, height_px=32)
+    model = build_student(ltf_config(width=8, latent=32, hidden=64, camera=cam))
+    labeller = Lambda(Simulator(bank, 1), LogReplayTeacher(), horizon_steps=40)
+    config = OptedConfig(scenes_per_iteration=2, updates_per_iteration=40, batch=32, lr=3e-3,
+                         epochs=1, train_backbone=True)
+    trainer = OptedTrainer(model, CameraStudentDriver(model, Rasterizer(scenes)), labeller, bank,
+                           config)
+    backbone = [p.clone() for p in model.backbone.parameters()]
+    trainer.train_iteration()
+    frames = trainer.buffer.rollouts[0]['frames']
+    assert frames.dtype == torch.uint8 and frames.shape[1:] == (1, 1, 32, 64, 3)
+    assert len(frames) == len(trainer.buffer.rollouts[0]['latent'])
+    assert not all(torch.equal(a, b) for a, b in zip(backbone, model.backbone.parameters()))
+    assert all(p.requires_grad for p in model.parameters())
+    torch.manual_seed(0)
+    untrained = build_student(ltf_config(width=8, latent=32, hidden=64, camera=cam))
+    assert buffer_loss(model, trainer.buffer, config) < 0.6 * buffer_loss(untrained,
+                                                                          trainer.buffer, config)
+    trainer.save(tmp_path / 'checkpoint.pt')
+    resumed = OptedTrainer(untrained, CameraStudentDriver(untrained, Rasterizer(scenes)),
+                           labeller, bank, config)
+    resumed.restore(tmp_path / 'checkpoint.pt')
+    assert torch.equal(resumed.buffer.rollouts[0]['frames'], frames)
+    assert all(torch.equal(a, b) for a, b in zip(untrained.parameters(), model.parameters()))
+
+
 def _initial_decoder(trained, cam):
     """The same student as before any update (seed 0), with the trained (frozen) backbone."""
     torch.manual_seed(0)

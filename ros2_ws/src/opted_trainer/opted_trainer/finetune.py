@@ -34,7 +34,7 @@ DEFAULT_TEACHER = REPO / 'checkpoints' / 'teacher-attention' / 'teacher.pt'
 DEFAULT_STUDENT = REPO / 'checkpoints' / 'student-ltf' / 'student.pt'
 CONFIG_FLAGS = ('method', 'scenes_per_iteration', 'buffer_rollouts', 'epochs',
                 'updates_per_iteration', 'batch', 'lr', 'consumed_s', 'consumed_weight',
-                'label_window', 'label_goal_beyond_m', 'decoder_loss', 'seed')
+                'label_window', 'label_goal_beyond_m', 'decoder_loss', 'train_backbone', 'seed')
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,6 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
     defaults = OptedConfig()
     for name in CONFIG_FLAGS:
         f = next(x for x in dataclasses.fields(OptedConfig) if x.name == name)
+        if isinstance(getattr(defaults, name), bool):
+            p.add_argument('--' + name.replace('_', '-'), action='store_true',
+                           help=f.metadata.get('doc'))
+            continue
         p.add_argument('--' + name.replace('_', '-'), type=type(getattr(defaults, name)),
                        default=getattr(defaults, name), help=f.metadata.get('doc'),
                        **({'choices': METHODS} if name == 'method' else

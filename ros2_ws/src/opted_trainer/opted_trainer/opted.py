@@ -69,6 +69,11 @@ class OptedConfig:
                "its deterministic flow integration) and the targets, in metres; 'own': the "
                "student's pre-training loss (VaVAM: flow matching in its standardised units, "
                'whose scale the pretrain logs set; LTF: the same L1)'})
+    train_backbone: bool = field(default=False, metadata={
+        'doc': "also train the camera backbone (the paper's camera students keep it frozen): "
+               "the buffer keeps every state's frames beside its latent and each update "
+               're-encodes them (a diagnosis: memory grows with the frames, ~100 kB a state '
+               'for one 128 x 256 frame)'})
     seed: int = field(default=0, metadata={'doc': 'scene order and minibatch seed'})
 
     @property
@@ -200,7 +205,10 @@ def episode_rollout(states: list[dict]) -> dict[str, torch.Tensor]:
         raise ValueError('episode_rollout: an episode without a labelled state')
     target = np.array([np.asarray(q['target'], np.float64) for q in states])
     valid = np.array([np.asarray(q['valid'], bool) for q in states])
+    frames = {'frames': torch.from_numpy(np.stack([q['frames'] for q in states]))} \
+        if 'frames' in states[0] else {}
     return {
+        **frames,
         'latent': torch.stack([torch.as_tensor(q['latent']) for q in states]).float(),
         'speed': torch.tensor(np.array([q['speed'] for q in states]), dtype=torch.float32),
         'accel': torch.tensor(np.array([q['accel'] for q in states]), dtype=torch.float32),
@@ -265,7 +273,8 @@ def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.nda
             for j, i in enumerate(live):
                 parts[i].append({'latent': step.latent[i], 'speed': obs.speed[i],
                                  'accel': obs.accel[i], 'command': obs.command[i],
-                                 'target': target[j], 'valid': valid[j]})
+                                 'target': target[j], 'valid': valid[j],
+                                 **({'frames': obs.frames[i]} if config.train_backbone else {})})
             if config.method == 'opted':
                 unlabelled.extend(parts[i][-1] for i in live)
             states += len(live)
@@ -295,9 +304,19 @@ def window_ends(m, corridor_m: float) -> np.ndarray:
 
 
 def decoder_optimiser(model, config: OptedConfig) -> torch.optim.Optimizer:
-    """AdamW over the decoder only (the backbone is frozen: its latents are cached)."""
-    model.freeze_backbone(True)
-    return torch.optim.AdamW(model.decoder_parameters, lr=config.lr, weight_decay=1e-4)
+    """AdamW over the decoder only (the backbone is frozen: its latents are cached), or over
+    every parameter with `train_backbone`."""
+    model.freeze_backbone(not config.train_backbone)
+    return torch.optim.AdamW(trained_parameters(model, config), lr=config.lr, weight_decay=1e-4)
+
+
+def trained_parameters(model, config: OptedConfig) -> list:
+    return list(model.parameters()) if config.train_backbone else model.decoder_parameters
+
+
+def buffer_fields(config: OptedConfig) -> tuple[str, ...]:
+    """What the buffer keeps per state: the frames too when the backbone trains."""
+    return RolloutBuffer.FIELDS + (('frames',) if config.train_backbone else ())
 
 
 def episode_schedule(num_scenes: int, epochs: int, seed: int) -> np.ndarray:
@@ -316,11 +335,13 @@ def update(model, optimiser, buffer: RolloutBuffer, config: OptedConfig,
     for _ in range(config.updates_per_iteration):
         b = buffer.sample(config.batch, rng)
         weights = alpha[None] * b['valid'].float()
-        loss = decoder_loss(model, config)(b['latent'], b['speed'], b['accel'], b['command'],
+        # With the backbone trained, the cached latents are stale: the frames are re-encoded.
+        latent = model.encode(b['frames'].numpy()) if config.train_backbone else b['latent']
+        loss = decoder_loss(model, config)(latent, b['speed'], b['accel'], b['command'],
                                            b['target'], weights)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.decoder_parameters, 1.0)
+        torch.nn.utils.clip_grad_norm_(trained_parameters(model, config), 1.0)
         optimiser.step()
         losses.append(loss.item())
     model.eval()
@@ -337,7 +358,9 @@ def rollouts_loss(model, rollouts: list[dict], config: OptedConfig) -> float:
     """The decoder's loss on every state of these rollouts (deterministic for LTF)."""
     alpha = torch.as_tensor(horizon_weights(model.config.times, config.consumed_s,
                                             config.consumed_weight), dtype=torch.float32)
-    cat = {f: torch.cat([r[f] for r in rollouts]) for f in RolloutBuffer.FIELDS}
+    cat = {f: torch.cat([r[f] for r in rollouts]) for f in buffer_fields(config)}
+    if config.train_backbone:
+        cat['latent'] = model.encode(cat['frames'].numpy())
     torch.manual_seed(0)
     return float(decoder_loss(model, config)(cat['latent'], cat['speed'], cat['accel'],
                                              cat['command'], cat['target'],
@@ -357,7 +380,7 @@ class OptedTrainer:
         self.model, self.driver, self.labeller, self.bank = model, driver, labeller, bank
         self.config, self.sim_config = config, sim_config
         self.optimiser = decoder_optimiser(model, config)
-        self.buffer = RolloutBuffer(config.buffer_rollouts)
+        self.buffer = RolloutBuffer(config.buffer_rollouts, buffer_fields(config))
         self.rng = np.random.default_rng(config.seed)
         self.iteration, self.episodes = 0, 0
         self.schedule = episode_schedule(bank.num_scenes, config.epochs, config.seed)
