@@ -237,3 +237,22 @@ def test_the_decoder_loss_is_eq3_on_the_plan_the_student_drives_for_vavam_too():
     assert decoder_loss(model, OptedConfig(decoder_loss='own')) == model.loss
     with pytest.raises(ValueError, match="decoder_loss: 'l2'"):
         OptedConfig(decoder_loss='l2')
+
+
+def test_a_run_recorded_before_train_backbone_existed_still_resumes(tmp_path):
+    scenes = [dataclasses.replace(scene_with([], ego_speed=6.0, steps=21), scene_id='old#a')]
+    bank = pack_scenes(scenes)
+    model = build_student(ltf_config(width=8, latent=32, hidden=64,
+                                     camera=CameraSpec(width_px=64, height_px=32)))
+    labeller = Lambda(Simulator(bank, 1), LogReplayTeacher(), horizon_steps=40)
+
+    def trainer(config):
+        return OptedTrainer(model, CameraStudentDriver(model, Rasterizer(scenes)), labeller,
+                            bank, config)
+    trainer(OptedConfig(epochs=1)).save(tmp_path / 'checkpoint.pt')
+    state = torch.load(tmp_path / 'checkpoint.pt', weights_only=True)
+    del state['config']['train_backbone']                 # as a run of an earlier commit
+    torch.save(state, tmp_path / 'old.pt')
+    trainer(OptedConfig(epochs=1)).restore(tmp_path / 'old.pt')
+    with pytest.raises(ValueError, match='another OptedConfig'):
+        trainer(OptedConfig(epochs=1, train_backbone=True)).restore(tmp_path / 'old.pt')

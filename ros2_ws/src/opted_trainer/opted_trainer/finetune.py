@@ -27,7 +27,8 @@ from opted_sim.scenes.sources import load_scene_set
 from opted_student.driver import CameraStudentDriver, score_student
 from opted_student.models import load_student, save_student
 from opted_teacher.lambda_labeller import lambda_from_checkpoint
-from opted_trainer.opted import DECODER_LOSSES, LABEL_WINDOWS, METHODS, OptedConfig, OptedTrainer
+from opted_trainer.opted import (DECODER_LOSSES, IMPLIED_CONFIG, LABEL_WINDOWS, METHODS,
+                                 OptedConfig, OptedTrainer)
 
 REPO = repo_root()
 DEFAULT_TEACHER = REPO / 'checkpoints' / 'teacher-attention' / 'teacher.pt'
@@ -96,7 +97,7 @@ def main(argv=None) -> int:
     run = args.run_dir
     settings = {'student': str(args.student), 'teacher': str(args.teacher), 'scenes': args.scenes,
                 'friction_circle': args.friction_circle, **dataclasses.asdict(config)}
-    if not pin_settings(run, settings, 'finetune'):
+    if not pin_settings(run, settings, 'finetune', implied=IMPLIED_CONFIG):
         return 2
 
     model, payload = load_student(args.student)

@@ -92,6 +92,10 @@ class OptedConfig:
                              f"{LABEL_WINDOWS}")
 
 
+# OptedConfig fields added after runs were recorded without them, with the value those runs had.
+IMPLIED_CONFIG = {'train_backbone': False}
+
+
 def horizon_weights(times: np.ndarray, consumed_s: float, consumed_weight: float) -> np.ndarray:
     """(K,) alpha_k, summing to 1: `consumed_weight` for t <= consumed_s, 1 beyond."""
     w = np.where(np.asarray(times) <= consumed_s + 1e-9, consumed_weight, 1.0)
@@ -415,7 +419,7 @@ class OptedTrainer:
 
     def restore(self, path: Path):
         state = torch.load(path, map_location='cpu', weights_only=True)
-        if state['config'] != dataclasses.asdict(self.config):
+        if {**IMPLIED_CONFIG, **state['config']} != dataclasses.asdict(self.config):
             raise ValueError(f'{path}: the run was started with another OptedConfig')
         self.model.load_state_dict(state['model'])
         self.optimiser.load_state_dict(state['optimiser'])
