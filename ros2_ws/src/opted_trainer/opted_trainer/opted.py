@@ -363,8 +363,9 @@ def rollouts_loss(model, rollouts: list[dict], config: OptedConfig) -> float:
     alpha = torch.as_tensor(horizon_weights(model.config.times, config.consumed_s,
                                             config.consumed_weight), dtype=torch.float32)
     cat = {f: torch.cat([r[f] for r in rollouts]) for f in buffer_fields(config)}
-    if config.train_backbone:
-        cat['latent'] = model.encode(cat['frames'].numpy())
+    if config.train_backbone:      # re-encoded in chunks: the frames as floats are 4x larger
+        cat['latent'] = torch.cat([model.encode(chunk.numpy())
+                                   for chunk in cat['frames'].split(256)])
     torch.manual_seed(0)
     return float(decoder_loss(model, config)(cat['latent'], cat['speed'], cat['accel'],
                                              cat['command'], cat['target'],
