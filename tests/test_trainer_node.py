@@ -301,6 +301,18 @@ def test_the_weights_are_the_decoders_bytes_and_acknowledged_once_by_sha256(ros_
         trainer.destroy_node()
 
 
+def test_the_trainer_node_refuses_to_train_the_backbone(ros_context, checkpoint, tmp_path):
+    """It publishes decoder weights only: a trained backbone would never reach the workers."""
+    from rclpy.parameter import Parameter
+
+    from opted_trainer.ros.trainer_node import TrainerNode
+    with pytest.raises(ValueError, match='opted.train_backbone'):
+        TrainerNode(context=ros_context, parameter_overrides=[
+            Parameter('checkpoint', value=str(checkpoint)),
+            Parameter('run_dir', value=str(tmp_path / 'run')),
+            Parameter('opted.train_backbone', value=True)])
+
+
 def test_evaluation_mode_scores_and_learns_nothing(ros_context, checkpoint, tmp_path):
     scenes = _scenes()
     run = tmp_path / 'run'

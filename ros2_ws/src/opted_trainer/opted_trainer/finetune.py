@@ -54,9 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     defaults = OptedConfig()
     for name in CONFIG_FLAGS:
         f = next(x for x in dataclasses.fields(OptedConfig) if x.name == name)
-        if isinstance(getattr(defaults, name), bool):
-            p.add_argument('--' + name.replace('_', '-'), action='store_true',
-                           help=f.metadata.get('doc'))
+        if isinstance(getattr(defaults, name), bool):     # --x / --no-x, whatever the default
+            p.add_argument('--' + name.replace('_', '-'), action=argparse.BooleanOptionalAction,
+                           default=getattr(defaults, name), help=f.metadata.get('doc'))
             continue
         p.add_argument('--' + name.replace('_', '-'), type=type(getattr(defaults, name)),
                        default=getattr(defaults, name), help=f.metadata.get('doc'),

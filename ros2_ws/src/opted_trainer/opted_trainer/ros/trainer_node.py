@@ -244,6 +244,10 @@ class TrainerNode(Node):
             raise ValueError(f"opted.label_window: '{self.config.label_window}'; the trainer "
                              "node labels every visited state ('episode'), 'scored' is the "
                              "in-process loop's only (opted finetune --label-window)")
+        if self.config.train_backbone:
+            raise ValueError("opted.train_backbone: true; the trainer node publishes decoder "
+                             "weights to frozen-backbone students, so the backbone stays frozen "
+                             "here (opted finetune --train-backbone trains it in process)")
         self.mode = self.settings.mode
         self.run_dir = Path(self.settings.run_dir) if self.settings.run_dir else None
         if self.mode == 'train' and self.run_dir is None:
