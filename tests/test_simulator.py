@@ -149,6 +149,43 @@ def test_goal_beyond_the_end_moves_only_the_last_goal():
     np.testing.assert_allclose(long_moved.obs.ego, long_plain.obs.ego)
 
 
+def test_the_command_observation_is_the_students_navigation_command():
+    """SimConfig.goal_observation 'command': the goal features hold a point 40 m straight ahead,
+    left or right (the camera students' navigation command), not the route goal; hand case on
+    the straight log along +x, and agreement with `navigation_command` at off-log states of real
+    scenes."""
+    from opted_sim.kernels import POS_SCALE
+    from opted_sim.navigation import Command, navigation_command
+    from opted_sim.scenes.sources import load_scene_set
+    sim = Simulator(pack_scenes([scene_with([])]), 1, SimConfig(goal_observation='command'))
+    place(sim, 10.0, 0.0)                                     # on the log, facing along it
+    np.testing.assert_allclose(sim.obs.ego[0, :2] * POS_SCALE, [40.0, 0.0], atol=1e-4)
+    place(sim, 10.0, 0.0, yaw=np.pi / 2)                      # facing +y: the route is right
+    np.testing.assert_allclose(sim.obs.ego[0, :2] * POS_SCALE, [0.0, -40.0], atol=1e-4)
+    place(sim, 10.0, 0.0, yaw=-np.pi / 2)
+    np.testing.assert_allclose(sim.obs.ego[0, :2] * POS_SCALE, [0.0, 40.0], atol=1e-4)
+    with pytest.raises(ValueError, match='goal_observation'):
+        SimConfig(goal_observation='route')
+
+    bank = pack_scenes(load_scene_set('womd:train:6'))
+    sim = Simulator(bank, 200, SimConfig(goal_observation='command'))
+    rng = np.random.default_rng(0)
+    scenes = rng.integers(0, bank.num_scenes, 200)
+    steps = np.minimum(rng.integers(0, 80, 200), bank.num_steps[scenes] - 2)
+    ego = sim.log_ego_state(scenes, steps)
+    ego[:, :2] += rng.normal(0.0, 2.0, (200, 2))
+    ego[:, 2] += rng.normal(0.0, 0.5, 200)
+    sim.set_ego_state(np.arange(200), scenes, steps, ego)
+    for _ in range(2):
+        angle = np.arctan2(sim.obs.ego[:, 1], sim.obs.ego[:, 0])
+        seen = np.where(angle > 1.0, Command.LEFT, np.where(angle < -1.0, Command.RIGHT,
+                                                             Command.STRAIGHT))
+        expected = navigation_command(bank, sim.state.scene, sim.state.ego)
+        assert len(set(expected.tolist())) == 3                # every command occurs
+        np.testing.assert_array_equal(seen, expected)
+        sim.step(np.tile([[1.0, 0.05]], (200, 1)))
+
+
 def test_observation_is_egocentric_and_masked():
     sim = sim_for([(30.0, 5.0, np.pi / 2, 4.0, 2.0), (200.0, 0.0, 0.0, 4.0, 2.0)])
     place(sim, 10.0, 0.0, yaw=np.pi / 2, speed=5.0)

@@ -113,6 +113,30 @@ def project_on_route(route_xy, route_s, route_len, scene, x, y, hint, window):
 
 
 @numba.njit(cache=True)
+def navigation_command(route_xy, route_s, route_len, scene, x, y, yaw, ahead, turn):
+    """`opted_sim.navigation.navigation_command` for one pose (rear axle x, y, yaw), as the angle
+    of its direction in the ego frame: LEFT pi / 2, STRAIGHT 0, RIGHT -pi / 2."""
+    n = route_len[scene]
+    best, s_now = np.inf, 0.0
+    for k in range(n):
+        dx, dy = route_xy[scene, k, 0] - x, route_xy[scene, k, 1] - y
+        d = dx * dx + dy * dy
+        if d < best:
+            best, s_now = d, route_s[scene, k]
+    k = min(np.searchsorted(route_s[scene, :n], s_now + ahead), n - 1)
+    dx, dy = route_xy[scene, k, 0] - x, route_xy[scene, k, 1] - y
+    if np.sqrt(dx * dx + dy * dy) < 2.0:
+        return 0.0
+    c, s = np.cos(yaw), np.sin(yaw)
+    bearing = np.arctan2(-s * dx + c * dy, c * dx + s * dy)
+    if bearing > turn:
+        return 0.5 * np.pi
+    if bearing < -turn:
+        return -0.5 * np.pi
+    return 0.0
+
+
+@numba.njit(cache=True)
 def classify_collision(ego_poly, agent_frame, agent_lo, agent_hi, ego_agent, t, ex, ey, radius,
                        agent_scale, poly):
     """Worst collision of the ego box this step: FRONT/LATERAL (at fault) over REAR over NONE.

@@ -24,11 +24,17 @@ from opted_sim import kernels as K
 from opted_sim.bank import SceneBank
 from opted_sim.dynamics import STATE_DIM, VehicleParams, _step_one, inverse_actions
 from opted_sim.geometry import box_corners
+from opted_sim.navigation import CommandConfig
+
+# The navigation command of SimConfig.goal_observation 'command': the camera students' default.
+_COMMAND = CommandConfig()
 
 
 @dataclass(frozen=True)
 class SimConfig:
     """Simulator settings. Distances in m, angles in rad, times in s."""
+
+    GOAL_OBSERVATIONS = ('goal', 'command')
 
     dt: float = field(default=0.1, metadata={'doc': 's, simulation step (the logs are 10 Hz)'})
     vehicle: VehicleParams = VehicleParams()
@@ -55,10 +61,22 @@ class SimConfig:
         'doc': 'm, a route goal at the end of the log is placed this far past it along the '
                "log's last heading (0: at the end). The end of a recording is no place to stop, "
                'and a camera student cannot see where it is: Lambda uses this for its labels'})
+    goal_observation: str = field(default='goal', metadata={
+        'doc': "what the observation's two goal features hold. 'goal': the route goal in the "
+               "ego frame (PufferDrive's). 'command': the navigation command a camera student "
+               'gets (opted_sim.navigation, from the logged route 40 m ahead) as a point 40 m '
+               'ahead, to the left or to the right of the ego; the route goal stays in the '
+               'reward only. A teacher whose labels a camera student must imitate should not '
+               'read where the log ends: the student cannot'})
     warmup_steps: int = field(default=0, metadata={
         'doc': 'steps after reset during which the ego follows its log (AlpaSim: 17)'})
     route_window: int = field(default=8, metadata={
         'doc': 'route points searched behind the last projection (x3 ahead) each step'})
+
+    def __post_init__(self):
+        if self.goal_observation not in self.GOAL_OBSERVATIONS:
+            raise ValueError(f'SimConfig.goal_observation must be one of '
+                             f"{self.GOAL_OBSERVATIONS}, got '{self.goal_observation}'")
 
 
 @dataclass(eq=False)
@@ -109,7 +127,8 @@ class Observation:
     """Egocentric, normalised policy input (N rows), PufferDrive's November 2025 layout plus the
     ego's current acceleration and steering, and traffic-light state on road segments.
 
-    ego: (N, 9) goal x, y; speed; width; length; collided, off-road flags; accel; steering.
+    ego: (N, 9) goal x, y (or the command point: SimConfig.goal_observation); speed; width;
+    length; collided, off-road flags; accel; steering.
     agents: (N, M, 7) relative x, y; width; length; cos, sin relative heading; speed.
     agent_mask: (N, M) bool.  roads: (N, R, 7) midpoint x, y; half-length; cos, sin direction;
     red, yellow light.  road_type: (N, R) int8 RoadType.  road_mask: (N, R) bool.
@@ -281,7 +300,8 @@ class Simulator:
                 c.dt, v.wheelbase, v.min_accel, v.max_accel, v.max_steer, v.max_speed,
                 v.rear_axle_offset, c.ego_shrink, c.agent_box_scale, c.collision_radius_m,
                 c.lane_half_width_m, c.route_max_distance_m, c.goal_radius_m, self.resample_steps,
-                c.warmup_steps, c.agent_radius_m, c.route_window, c.goal_beyond_end_m)
+                c.warmup_steps, c.agent_radius_m, c.route_window, c.goal_beyond_end_m,
+                c.goal_observation == 'command', _COMMAND.ahead_m, _COMMAND.turn_rad)
 
 
 @numba.njit(cache=True)
@@ -309,7 +329,7 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scr
                      dt, wheelbase, min_a, max_a, max_steer, max_v, rear_offset, ego_shrink,
                      agent_scale, collision_radius, lane_half_width, route_max_distance,
                      goal_radius, resample_steps, warmup_steps, agent_radius, route_window,
-                     goal_beyond):
+                     goal_beyond, observe_command, command_ahead, command_turn):
     sc, t = scene[i], tt[i]
     j_ego = ego_agent[sc]
     x, y, yaw = ego[i, 0], ego[i, 1], ego[i, 2]
@@ -360,6 +380,10 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scr
             goal_hit[i] = False
         goal_step[i] = new_goal
         gx, gy = _goal_xy(agent_xy, agent_yaw, j_ego, goal_step[i], last, goal_beyond)
+    if observe_command:
+        turn = K.navigation_command(route_xy, route_s, route_len, sc, x, y, yaw, command_ahead,
+                                    command_turn)
+        gx, gy = x + command_ahead * np.cos(yaw + turn), y + command_ahead * np.sin(yaw + turn)
 
     K.write_observation(o_ego[i], o_agents[i], o_agent_mask[i], o_roads[i], o_road_type[i],
                         o_road_mask[i], segs, count, seg_feat, light_states, agent_frame,
@@ -396,7 +420,8 @@ def _step_kernel(actions, polys, segs, segd, scratch_d, scratch_j, *args):
      o_ego, o_agents, o_agent_mask, o_roads, o_road_type, o_road_mask,
      dt, wheelbase, min_a, max_a, max_steer, max_v, rear_offset, ego_shrink, agent_scale,
      collision_radius, lane_half_width, route_max_distance, goal_radius, resample_steps,
-     warmup_steps, agent_radius, route_window, goal_beyond) = args
+     warmup_steps, agent_radius, route_window, goal_beyond, observe_command, command_ahead,
+     command_turn) = args
     nxt = np.zeros(6)
     for i in range(actions.shape[0]):
         sc, t = scene[i], tt[i]

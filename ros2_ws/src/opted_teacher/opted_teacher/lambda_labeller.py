@@ -221,7 +221,8 @@ class TeacherLabeller:
 
 
 # The simulator settings a teacher checkpoint records (`train-teacher`) and is driven with.
-RECORDED_SIM_SETTINGS = ('max_agents', 'max_roads', 'goal_beyond_end_m', 'long_scene_s')
+RECORDED_SIM_SETTINGS = ('max_agents', 'max_roads', 'goal_beyond_end_m', 'long_scene_s',
+                         'goal_observation')
 
 
 def recorded_sim_config(config: SimConfig) -> dict:

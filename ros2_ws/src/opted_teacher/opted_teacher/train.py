@@ -30,11 +30,12 @@ SETTINGS = ('scenes', 'kind', 'reward', 'num_envs', 'rollout_steps', 'max_agents
             'width', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed', 'init_from',
             'bc_init_epochs', 'bptt_steps', 'random_start_s', 'bc_coef', 'bc_scenes',
             'perturb_fraction', 'perturb_lateral_m', 'perturb_yaw_rad', 'goal_beyond_end_m',
-            'anneal_lr', 'long_scene_s')
+            'anneal_lr', 'long_scene_s', 'goal_observation')
 # the settings of runs recorded before the settings existed
 IMPLIED = {'bptt_steps': 1, 'random_start_s': 0.0, 'bc_coef': 0.0, 'bc_scenes': '',
            'perturb_fraction': 0.0, 'perturb_lateral_m': 3.0, 'perturb_yaw_rad': 0.25,
-           'goal_beyond_end_m': 0.0, 'anneal_lr': False, 'long_scene_s': SimConfig.long_scene_s}
+           'goal_beyond_end_m': 0.0, 'anneal_lr': False, 'long_scene_s': SimConfig.long_scene_s,
+           'goal_observation': SimConfig.goal_observation}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -90,6 +91,12 @@ def build_parser() -> argparse.ArgumentParser:
                         'teacher, on 20 s scenes); shorter ones one goal, the log\'s end (its '
                         'WOMD setting). 0: every scene resamples. Recorded in the checkpoint; '
                         'Lambda and evaluate use it')
+    p.add_argument('--goal-observation', choices=SimConfig.GOAL_OBSERVATIONS,
+                   default=SimConfig.goal_observation,
+                   help="SimConfig.goal_observation: 'command' puts the camera students' "
+                        'navigation command where the route goal was in the observation, so the '
+                        'teacher reads no more of the route than they do (the goal stays in the '
+                        'reward). Recorded in the checkpoint; Lambda and evaluate use it')
     p.add_argument('--checkpoint-every', type=int, default=10, help='iterations')
     p.add_argument('--threads', type=int, default=2, help='torch threads')
     return p
@@ -133,7 +140,8 @@ def main(argv=None) -> int:
     del scenes
     sim_config = SimConfig(max_agents=args.max_agents, max_roads=args.max_roads,
                            goal_beyond_end_m=args.goal_beyond_end_m,
-                           long_scene_s=args.long_scene_s)
+                           long_scene_s=args.long_scene_s,
+                           goal_observation=args.goal_observation)
     sim = Simulator(bank, args.num_envs, sim_config)
     reward = DenseRouteReward() if args.reward == 'dense' else SparseGoalReward()
     trainer = PPOTrainer(sim, reward, PPOConfig(
