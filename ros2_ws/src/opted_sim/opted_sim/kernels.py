@@ -113,9 +113,11 @@ def project_on_route(route_xy, route_s, route_len, scene, x, y, hint, window):
 
 
 @numba.njit(cache=True)
-def navigation_command(route_xy, route_s, route_len, scene, x, y, yaw, ahead, turn):
-    """`opted_sim.navigation.navigation_command` for one pose (rear axle x, y, yaw), as the angle
-    of its direction in the ego frame: LEFT pi / 2, STRAIGHT 0, RIGHT -pi / 2."""
+def navigation_turn(route_xy, route_s, route_len, scene, x, y, yaw, ahead, turn):
+    """The navigation command (`opted_sim.navigation`) at one pose (rear axle x, y, yaw) as a
+    turn: +1 left, 0 straight, -1 right. The bearing, in the ego frame, of the route point
+    `ahead` m beyond the route point nearest the pose (the route's end where it is shorter) is a
+    turn beyond +-`turn` rad; straight within 2 m of that point."""
     n = route_len[scene]
     best, s_now = np.inf, 0.0
     for k in range(n):
@@ -126,14 +128,22 @@ def navigation_command(route_xy, route_s, route_len, scene, x, y, yaw, ahead, tu
     k = min(np.searchsorted(route_s[scene, :n], s_now + ahead), n - 1)
     dx, dy = route_xy[scene, k, 0] - x, route_xy[scene, k, 1] - y
     if np.sqrt(dx * dx + dy * dy) < 2.0:
-        return 0.0
+        return 0
     c, s = np.cos(yaw), np.sin(yaw)
     bearing = np.arctan2(-s * dx + c * dy, c * dx + s * dy)
     if bearing > turn:
-        return 0.5 * np.pi
+        return 1
     if bearing < -turn:
-        return -0.5 * np.pi
-    return 0.0
+        return -1
+    return 0
+
+
+@numba.njit(cache=True)
+def navigation_turns(route_xy, route_s, route_len, scenes, pose, ahead, turn, out):
+    """`navigation_turn` of each row (scenes (B,), pose (B, >=3)) into out (B,)."""
+    for i in range(len(scenes)):
+        out[i] = navigation_turn(route_xy, route_s, route_len, scenes[i], pose[i, 0], pose[i, 1],
+                                 pose[i, 2], ahead, turn)
 
 
 @numba.njit(cache=True)

@@ -5,13 +5,13 @@ lives in the simulator package because the simulator node publishes it; the stud
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from enum import IntEnum
 
 import numpy as np
 
 from opted_sim.bank import SceneBank
+from opted_sim.kernels import navigation_turns
 
 
 class Command(IntEnum):
@@ -42,21 +42,11 @@ def route_arclength_at(bank: SceneBank, scenes: np.ndarray, xy: np.ndarray) -> n
 def navigation_command(bank: SceneBank, scenes: np.ndarray, pose: np.ndarray,
                        config: CommandConfig = CommandConfig()) -> np.ndarray:
     """(B,) Command: bearing, in the ego frame, of the logged route point `ahead_m` beyond the
-    route point nearest the ego (the route's end where it is shorter)."""
-    scenes = np.asarray(scenes, np.int64)
-    pose = np.asarray(pose, np.float64)
-    s_now = route_arclength_at(bank, scenes, pose[:, :2])
-    out = np.full(len(scenes), int(Command.STRAIGHT), np.int64)
-    for i, s in enumerate(scenes):
-        n = int(bank.route_len[s])
-        k = min(int(np.searchsorted(bank.route_s[s, :n], s_now[i] + config.ahead_m)), n - 1)
-        dx, dy = bank.route_xy[s, k] - pose[i, :2]
-        if math.hypot(dx, dy) < 2.0:
-            continue
-        c, si = math.cos(pose[i, 2]), math.sin(pose[i, 2])
-        bearing = math.atan2(-si * dx + c * dy, c * dx + si * dy)
-        if bearing > config.turn_rad:
-            out[i] = Command.LEFT
-        elif bearing < -config.turn_rad:
-            out[i] = Command.RIGHT
-    return out
+    route point nearest the ego (the route's end where it is shorter); `kernels.navigation_turn`,
+    which the simulator's 'command' observation uses too."""
+    scenes = np.ascontiguousarray(scenes, np.int64)
+    pose = np.ascontiguousarray(pose, np.float64).reshape(len(scenes), -1)
+    turns = np.zeros(len(scenes), np.int64)
+    navigation_turns(bank.route_xy, bank.route_s, bank.route_len, scenes, pose, config.ahead_m,
+                     config.turn_rad, turns)
+    return int(Command.STRAIGHT) - turns            # +1 left -> LEFT (0), -1 right -> RIGHT (2)

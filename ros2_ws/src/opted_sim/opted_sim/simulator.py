@@ -381,8 +381,8 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scr
         goal_step[i] = new_goal
         gx, gy = _goal_xy(agent_xy, agent_yaw, j_ego, goal_step[i], last, goal_beyond)
     if observe_command:
-        turn = K.navigation_command(route_xy, route_s, route_len, sc, x, y, yaw, command_ahead,
-                                    command_turn)
+        turn = 0.5 * np.pi * K.navigation_turn(route_xy, route_s, route_len, sc, x, y, yaw,
+                                               command_ahead, command_turn)
         gx, gy = x + command_ahead * np.cos(yaw + turn), y + command_ahead * np.sin(yaw + turn)
 
     K.write_observation(o_ego[i], o_agents[i], o_agent_mask[i], o_roads[i], o_road_type[i],
