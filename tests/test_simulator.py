@@ -201,6 +201,40 @@ def test_observation_is_egocentric_and_masked():
     assert not o.agent_mask[0, 1:].any() and (o.agents[0, 1:] == 0).all()
 
 
+def test_a_limited_view_observes_only_what_lies_ahead_of_the_camera():
+    """SimConfig.view_fov_deg 90: partners and road-segment midpoints more than 45 deg off the
+    heading, seen from the view origin (1.9 m ahead of the rear axle), are left out, and the road
+    slots fill with the nearest segments in view; 360 (the default) observes all round."""
+    from opted_sim.kernels import POS_SCALE
+    from opted_sim.scenes.model import RoadGraph, RoadType
+    # rear axle at x = 10 - offset, so the view origin is at x = 10 - offset + 1.9 ~ 10.5
+    agents = [(30.0, 0.0, 0.0, 4.0, 2.0),        # straight ahead: in view
+              (-10.0, 0.0, 0.0, 4.0, 2.0),       # behind
+              (14.0, 12.0, 0.0, 4.0, 2.0),       # ~74 deg to the left: out
+              (20.0, -8.0, 0.0, 4.0, 2.0)]       # ~40 deg to the right: in view
+    pieces = [np.array([[x, y], [x + 5.0, y]]) for x in range(-50, 100, 5) for y in (0.0, 6.0)]
+    roads = RoadGraph.from_polylines(pieces, [RoadType.LANE] * len(pieces))     # 5 m segments
+    bank = pack_scenes([scene_with(agents, roads=roads)])
+    origin = 10.0 - PARAMS.rear_axle_offset + 1.9
+    seen = {}
+    for fov in (360.0, 90.0):
+        sim = Simulator(bank, 1, SimConfig(max_roads=8, view_fov_deg=fov))
+        place(sim, 10.0, 0.0)
+        o = sim.obs
+        xy = o.agents[0, o.agent_mask[0], :2] * POS_SCALE + [10.0 - PARAMS.rear_axle_offset, 0.0]
+        seen[fov] = sorted(np.round(xy, 3).tolist())
+        roads = o.roads[0, o.road_mask[0], :2] * POS_SCALE
+        ahead = roads[:, 0] - (origin - (10.0 - PARAMS.rear_axle_offset))
+        in_view = ahead >= np.cos(np.pi / 4) * np.hypot(ahead, roads[:, 1]) - 1e-6
+        assert o.road_mask[0].sum() == 8                    # the slots are full either way
+        assert in_view.all() == (fov == 90.0)               # all round: some lie behind
+        assert not o.agent_mask[0, len(seen[fov]):].any()
+    assert seen[360.0] == sorted([[a[0], a[1]] for a in agents])
+    assert seen[90.0] == [[20.0, -8.0], [30.0, 0.0]]
+    with pytest.raises(ValueError, match='view_fov_deg'):
+        SimConfig(view_fov_deg=0.0)
+
+
 def test_fork_copies_state_and_leaves_the_parent_alone():
     sim = Simulator(pack_scenes([scene_with([(60.0, 0.0, 0.0, 4.0, 2.0)])]), 3)
     sim.reset(np.zeros(3, np.int64))
@@ -244,3 +278,18 @@ def test_bad_synchronisation_requests_are_rejected():
         sim.set_ego_state(np.array([0]), np.array([0]), np.array([0]), np.full((1, 6), np.nan))
     with pytest.raises(ValueError, match='step outside'):
         sim.set_ego_state(np.array([0]), np.array([0]), np.array([91]), np.zeros((1, 6)))
+
+
+def test_the_numba_cache_folder_follows_every_jitted_source(tmp_path):
+    """numba_cache.source_digest changes with the bytes of any module that uses numba (a callee's
+    file included), and not with a module that does not."""
+    from opted_sim.numba_cache import source_digest
+    package = tmp_path / 'opted_x' / 'opted_x'
+    package.mkdir(parents=True)
+    (package / 'kernels.py').write_text('import numba\nSCALE = 1.0\n')
+    (package / 'cli.py').write_text('print("hi")\n')
+    first = source_digest(tmp_path)
+    (package / 'cli.py').write_text('print("hello")\n')
+    assert source_digest(tmp_path) == first
+    (package / 'kernels.py').write_text('import numba\nSCALE = 2.0\n')
+    assert source_digest(tmp_path) != first

@@ -638,8 +638,9 @@ def test_a_resumed_run_drops_the_log_rows_after_its_checkpoint(tmp_path):
 
 
 def test_a_teacher_trained_with_its_goal_past_the_log_end_labels_with_it(tmp_path):
-    """train-teacher --goal-beyond-end-m and --goal-observation are recorded in the checkpoint;
-    Lambda and evaluate drive the teacher with them, and an explicit goal distance overrides."""
+    """train-teacher --goal-beyond-end-m, --goal-observation and --view-fov-deg are recorded in
+    the checkpoint; Lambda and evaluate drive the teacher with them, and an explicit goal distance
+    overrides."""
     from opted_sim.bank import pack_scenes
     from opted_sim.scenes.sources import load_scene_set
     from opted_teacher import train
@@ -648,14 +649,18 @@ def test_a_teacher_trained_with_its_goal_past_the_log_end_labels_with_it(tmp_pat
     run = tmp_path / 'run'
     assert train.main(['--run-dir', str(run), '--scenes', 'gen:target:2', '--iterations', '1',
                        '--num-envs', '4', '--rollout-steps', '4', '--threads', '1',
-                       '--goal-beyond-end-m', '25', '--goal-observation', 'command']) == 0
+                       '--goal-beyond-end-m', '25', '--goal-observation', 'command',
+                       '--view-fov-deg', '90']) == 0
     _, payload = load_teacher(run / 'teacher.pt')
     assert teacher_sim_config(payload).goal_beyond_end_m == 25.0
     assert teacher_sim_config(payload).goal_observation == 'command'
+    assert teacher_sim_config(payload).view_fov_deg == 90.0
     assert teacher_sim_config({}).goal_observation == 'goal'         # checkpoints from before
+    assert teacher_sim_config({}).view_fov_deg == 360.0
     bank = pack_scenes(load_scene_set('gen:target:2'))
     config = lambda_from_checkpoint(run / 'teacher.pt', bank).base.config
     assert config.goal_beyond_end_m == 25.0 and config.goal_observation == 'command'
+    assert config.view_fov_deg == 90.0
     assert lambda_from_checkpoint(run / 'teacher.pt', bank, goal_beyond_end_m=0.0
                                   ).base.config.goal_beyond_end_m == 0.0
     # a resumed run with another goal is refused (the setting is pinned)

@@ -248,11 +248,24 @@ def lane_alignment(segs, segd, count, slack, seg_a, seg_b, seg_dir, seg_type, x,
 
 
 @numba.njit(cache=True)
+def in_view(lx, ly, view_cos, view_x):
+    """Whether a point (lx, ly) of the ego frame (rear axle) lies within the view: its bearing
+    from the view's origin (view_x m ahead) at most acos(view_cos) off the heading."""
+    if view_cos <= -1.0:
+        return True
+    ax = lx - view_x
+    return ax >= view_cos * np.sqrt(ax * ax + ly * ly)
+
+
+@numba.njit(cache=True)
 def write_observation(ego_obs, agent_obs, agent_mask, road_obs, road_type, road_mask,
                       segs, count, seg_feat, light_states, agent_frame, agent_lo, agent_hi,
                       ego_agent, t, rx, ry, yaw, speed, accel, steer, length, width, goal_x, goal_y,
-                      collided, offroad, max_steer, agent_radius, scratch_d, scratch_j):
-    """Egocentric, normalised observation at the rear axle (rx, ry, yaw), written in place."""
+                      collided, offroad, max_steer, agent_radius, scratch_d, scratch_j,
+                      view_cos=-1.0, view_x=0.0):
+    """Egocentric, normalised observation at the rear axle (rx, ry, yaw), written in place.
+    Partners and road-segment midpoints outside the view (`in_view`: view_cos the cosine of half
+    its angle, view_x its origin ahead of the rear axle; view_cos -1 sees all round) are left out."""
     c, s = np.cos(yaw), np.sin(yaw)
     gx, gy = goal_x - rx, goal_y - ry
     ego_obs[0] = (c * gx + s * gy) / POS_SCALE
@@ -275,7 +288,7 @@ def write_observation(ego_obs, agent_obs, agent_mask, road_obs, road_type, road_
             continue
         dx, dy = frame[j, F_X] - rx, frame[j, F_Y] - ry
         d2 = dx * dx + dy * dy
-        if d2 <= r2:
+        if d2 <= r2 and in_view(c * dx + s * dy, -s * dx + c * dy, view_cos, view_x):
             scratch_d[n] = d2
             scratch_j[n] = j
             n += 1
@@ -314,19 +327,23 @@ def write_observation(ego_obs, agent_obs, agent_mask, road_obs, road_type, road_
         agent_obs[k, 6] = frame[j, F_SPEED] / SPEED_SCALE
         agent_mask[k] = True
 
-    # Road segments: midpoint, half-length, direction, traffic-light state, type.
-    for k in range(road_obs.shape[0]):
-        g = segs[k] if k < count else -1
+    # Road segments: midpoint, half-length, direction, traffic-light state, type. The slots take
+    # the nearest segments of the cell list (sorted by distance), those in view where it is limited.
+    slots, k = road_obs.shape[0], 0
+    for j in range(count):
+        if k >= slots:
+            break
+        g = segs[j]
         if g < 0:
-            road_mask[k] = False
-            road_type[k] = 0
-            road_obs[k, :] = 0.0
             continue
         feat = seg_feat[g]
         mx, my = feat[G_MID_X] - rx, feat[G_MID_Y] - ry
+        lx, ly = c * mx + s * my, -s * mx + c * my
+        if not in_view(lx, ly, view_cos, view_x):
+            continue
         ux, uy = feat[G_DIR_X], feat[G_DIR_Y]
-        road_obs[k, 0] = (c * mx + s * my) / POS_SCALE
-        road_obs[k, 1] = (-s * mx + c * my) / POS_SCALE
+        road_obs[k, 0] = lx / POS_SCALE
+        road_obs[k, 1] = ly / POS_SCALE
         road_obs[k, 2] = feat[G_HALF] / LENGTH_SCALE
         road_obs[k, 3] = c * ux + s * uy
         road_obs[k, 4] = -s * ux + c * uy
@@ -336,3 +353,8 @@ def write_observation(ego_obs, agent_obs, agent_mask, road_obs, road_type, road_
         road_obs[k, 6] = 1.0 if state == LIGHT_CAUTION else 0.0
         road_type[k] = int(feat[G_TYPE])
         road_mask[k] = True
+        k += 1
+    for m in range(k, slots):
+        road_mask[m] = False
+        road_type[m] = 0
+        road_obs[m, :] = 0.0

@@ -15,13 +15,14 @@ they are truncated at the end of the log. Terminated and truncated stay separate
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import numba
 import numpy as np
 
 from opted_sim import kernels as K
-from opted_sim.bank import SceneBank
+from opted_sim.bank import BankConfig, SceneBank
 from opted_sim.dynamics import STATE_DIM, VehicleParams, _step_one, inverse_actions
 from opted_sim.geometry import box_corners
 from opted_sim.navigation import CommandConfig
@@ -68,6 +69,14 @@ class SimConfig:
                'ahead, to the left or to the right of the ego; the route goal stays in the '
                'reward only. A teacher whose labels a camera student must imitate should not '
                'read where the log ends: the student cannot'})
+    view_fov_deg: float = field(default=360.0, metadata={
+        'doc': 'deg, horizontal angle of the view the observation holds: partners and road '
+               'segments (by their midpoints) whose bearing from the view origin lies more than '
+               'half of it off the heading are left out. 360: all round (PufferDrive\'s); the '
+               "camera students' front camera sees 90 (CameraSpec.hfov_deg)"})
+    view_origin_m: float = field(default=1.9, metadata={
+        'doc': 'm, where the view angle is measured from, ahead of the rear axle (the front '
+               "camera's CameraSpec.x_m)"})
     warmup_steps: int = field(default=0, metadata={
         'doc': 'steps after reset during which the ego follows its log (AlpaSim: 17)'})
     route_window: int = field(default=8, metadata={
@@ -77,6 +86,17 @@ class SimConfig:
         if self.goal_observation not in self.GOAL_OBSERVATIONS:
             raise ValueError(f'SimConfig.goal_observation must be one of '
                              f"{self.GOAL_OBSERVATIONS}, got '{self.goal_observation}'")
+        if not 0.0 < self.view_fov_deg <= 360.0:
+            raise ValueError(f'SimConfig.view_fov_deg must lie in (0, 360], got '
+                             f'{self.view_fov_deg}')
+
+    def bank_config(self) -> BankConfig:
+        """Cell lists as long as this observation needs (memory scales with them): its road
+        slots (at least 16); with a limited view the default length, from whose nearest segments
+        those in view fill the slots (as Lambda's banks, packed with the default, do)."""
+        if self.view_fov_deg < 360.0:
+            return BankConfig()
+        return BankConfig(cell_segments=max(self.max_roads, 16))
 
 
 @dataclass(eq=False)
@@ -301,7 +321,9 @@ class Simulator:
                 v.rear_axle_offset, c.ego_shrink, c.agent_box_scale, c.collision_radius_m,
                 c.lane_half_width_m, c.route_max_distance_m, c.goal_radius_m, self.resample_steps,
                 c.warmup_steps, c.agent_radius_m, c.route_window, c.goal_beyond_end_m,
-                c.goal_observation == 'command', _COMMAND.ahead_m, _COMMAND.turn_rad)
+                c.goal_observation == 'command', _COMMAND.ahead_m, _COMMAND.turn_rad,
+                -1.0 if c.view_fov_deg >= 360.0 else math.cos(math.radians(c.view_fov_deg / 2)),
+                c.view_origin_m)
 
 
 @numba.njit(cache=True)
@@ -329,7 +351,7 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scr
                      dt, wheelbase, min_a, max_a, max_steer, max_v, rear_offset, ego_shrink,
                      agent_scale, collision_radius, lane_half_width, route_max_distance,
                      goal_radius, resample_steps, warmup_steps, agent_radius, route_window,
-                     goal_beyond, observe_command, command_ahead, command_turn):
+                     goal_beyond, observe_command, command_ahead, command_turn, view_cos, view_x):
     sc, t = scene[i], tt[i]
     j_ego = ego_agent[sc]
     x, y, yaw = ego[i, 0], ego[i, 1], ego[i, 2]
@@ -389,7 +411,8 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scr
                         o_road_mask[i], segs, count, seg_feat, light_states, agent_frame,
                         agent_offset[sc], agent_offset[sc + 1], j_ego, t, x, y, yaw, ego[i, 3],
                         ego[i, 4], ego[i, 5], length, width, gx, gy, m_collision[i] != K.NONE,
-                        m_offroad[i], max_steer, agent_radius, scratch_d, scratch_j)
+                        m_offroad[i], max_steer, agent_radius, scratch_d, scratch_j, view_cos,
+                        view_x)
 
 
 def _scratch(args):
@@ -421,7 +444,7 @@ def _step_kernel(actions, polys, segs, segd, scratch_d, scratch_j, *args):
      dt, wheelbase, min_a, max_a, max_steer, max_v, rear_offset, ego_shrink, agent_scale,
      collision_radius, lane_half_width, route_max_distance, goal_radius, resample_steps,
      warmup_steps, agent_radius, route_window, goal_beyond, observe_command, command_ahead,
-     command_turn) = args
+     command_turn, view_cos, view_x) = args
     nxt = np.zeros(6)
     for i in range(actions.shape[0]):
         sc, t = scene[i], tt[i]

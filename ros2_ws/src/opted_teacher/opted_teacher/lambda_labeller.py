@@ -222,7 +222,7 @@ class TeacherLabeller:
 
 # The simulator settings a teacher checkpoint records (`train-teacher`) and is driven with.
 RECORDED_SIM_SETTINGS = ('max_agents', 'max_roads', 'goal_beyond_end_m', 'long_scene_s',
-                         'goal_observation')
+                         'goal_observation', 'view_fov_deg', 'view_origin_m')
 
 
 def recorded_sim_config(config: SimConfig) -> dict:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from opted_sim.bank import BankConfig, pack_scenes
+from opted_sim.bank import pack_scenes
 from opted_sim.rewards import DenseRouteReward, SparseGoalReward
 from opted_sim.run_folder import pin_settings, save_figure
 from opted_sim.scenes.sources import load_scene_set
@@ -30,12 +30,12 @@ SETTINGS = ('scenes', 'kind', 'reward', 'num_envs', 'rollout_steps', 'max_agents
             'width', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed', 'init_from',
             'bc_init_epochs', 'bptt_steps', 'random_start_s', 'bc_coef', 'bc_scenes',
             'perturb_fraction', 'perturb_lateral_m', 'perturb_yaw_rad', 'goal_beyond_end_m',
-            'anneal_lr', 'long_scene_s', 'goal_observation')
+            'anneal_lr', 'long_scene_s', 'goal_observation', 'view_fov_deg')
 # the settings of runs recorded before the settings existed
 IMPLIED = {'bptt_steps': 1, 'random_start_s': 0.0, 'bc_coef': 0.0, 'bc_scenes': '',
            'perturb_fraction': 0.0, 'perturb_lateral_m': 3.0, 'perturb_yaw_rad': 0.25,
            'goal_beyond_end_m': 0.0, 'anneal_lr': False, 'long_scene_s': SimConfig.long_scene_s,
-           'goal_observation': SimConfig.goal_observation}
+           'goal_observation': SimConfig.goal_observation, 'view_fov_deg': SimConfig.view_fov_deg}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -97,6 +97,11 @@ def build_parser() -> argparse.ArgumentParser:
                         'navigation command where the route goal was in the observation, so the '
                         'teacher reads no more of the route than they do (the goal stays in the '
                         'reward). Recorded in the checkpoint; Lambda and evaluate use it')
+    p.add_argument('--view-fov-deg', type=float, default=SimConfig.view_fov_deg,
+                   help='SimConfig.view_fov_deg: the teacher observes only the partners and road '
+                        "segments within this angle ahead of the camera students' front camera "
+                        '(90: what that camera sees); 360: all round. Recorded in the checkpoint; '
+                        'Lambda and evaluate use it')
     p.add_argument('--checkpoint-every', type=int, default=10, help='iterations')
     p.add_argument('--threads', type=int, default=2, help='torch threads')
     return p
@@ -132,16 +137,16 @@ def main(argv=None) -> int:
     if not pin_settings(run, settings, 'train-teacher', IMPLIED):
         return 2
 
-    scenes = load_scene_set(args.scenes, progress=True)
-    # Cell lists only as long as the observation needs: memory scales with them.
-    bank = pack_scenes(scenes, BankConfig(cell_segments=max(args.max_roads, 16)))
-    # The bank holds everything the run reads; the scene objects would stay in memory for the
-    # whole run (about 0.2 GB per 1,000 generated scenes, beside the bank's 0.65 GB of arrays).
-    del scenes
     sim_config = SimConfig(max_agents=args.max_agents, max_roads=args.max_roads,
                            goal_beyond_end_m=args.goal_beyond_end_m,
                            long_scene_s=args.long_scene_s,
-                           goal_observation=args.goal_observation)
+                           goal_observation=args.goal_observation,
+                           view_fov_deg=args.view_fov_deg)
+    scenes = load_scene_set(args.scenes, progress=True)
+    bank = pack_scenes(scenes, sim_config.bank_config())
+    # The bank holds everything the run reads; the scene objects would stay in memory for the
+    # whole run (about 0.2 GB per 1,000 generated scenes, beside the bank's 0.65 GB of arrays).
+    del scenes
     sim = Simulator(bank, args.num_envs, sim_config)
     reward = DenseRouteReward() if args.reward == 'dense' else SparseGoalReward()
     trainer = PPOTrainer(sim, reward, PPOConfig(
@@ -154,8 +159,7 @@ def main(argv=None) -> int:
         TeacherConfig(kind=args.kind, width=args.width))
     if args.bc_coef:
         from opted_teacher.bc_init import logged_demonstrations
-        demo_bank = pack_scenes(load_scene_set(args.bc_scenes), BankConfig(
-            cell_segments=max(args.max_roads, 16)))
+        demo_bank = pack_scenes(load_scene_set(args.bc_scenes), sim_config.bank_config())
         demos = logged_demonstrations(
             Simulator(demo_bank, min(args.num_envs, demo_bank.num_scenes), sim_config))
         trainer.set_demonstrations(*demos)

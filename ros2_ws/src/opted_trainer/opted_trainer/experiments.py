@@ -243,7 +243,6 @@ def sample_efficiency(argv=None) -> int:
                         'policy (their episodes count)')
     p.add_argument('--out', default='sample_efficiency')
     args = p.parse_args(argv)
-    from opted_sim.bank import BankConfig
     from opted_sim.scenes.sources import load_scene_set
     from opted_teacher.lambda_labeller import teacher_sim_config
     from opted_teacher.policy import load_teacher
@@ -254,7 +253,7 @@ def sample_efficiency(argv=None) -> int:
     student, payload = load_teacher(args.student)
     teacher, _ = load_teacher(args.teacher)
     sim_config = teacher_sim_config(payload, max_agents=32, max_roads=64)
-    cells = BankConfig(cell_segments=max(sim_config.max_roads, 16))
+    cells = sim_config.bank_config()
     bank = pack_scenes(load_scene_set(args.scenes, progress=True), cells)
     eval_bank = pack_scenes(load_scene_set(args.eval_scenes), cells)
     teacher_score = _score_action_policy(teacher, eval_bank, sim_config)
@@ -560,7 +559,6 @@ def table3(argv=None) -> int:
                    help='where each row trains and keeps its result (default '
                         'runs/experiments/<out>); a finished row is read back, not re-run')
     args = p.parse_args(argv)
-    from opted_sim.bank import BankConfig
     from opted_sim.scenes.sources import load_scene_set
     from opted_teacher.lambda_labeller import teacher_sim_config
     from opted_teacher.policy import load_teacher, save_teacher
@@ -599,7 +597,7 @@ def table3(argv=None) -> int:
     student_path = Path(args.student)
     _, payload = load_teacher(student_path)
     sim_config = teacher_sim_config(payload, max_agents=32, max_roads=64)
-    cells = BankConfig(cell_segments=max(sim_config.max_roads, 16))
+    cells = sim_config.bank_config()
     eval_specs = [s for s in args.eval_scenes.split(',') if s]
     eval_banks = {spec: pack_scenes(load_scene_set(spec), cells) for spec in eval_specs}
     root = args.runs_dir or REPO / 'runs' / 'experiments' / args.out
