@@ -264,8 +264,8 @@ def write_observation(ego_obs, agent_obs, agent_mask, road_obs, road_type, road_
                       collided, offroad, max_steer, agent_radius, scratch_d, scratch_j,
                       view_cos=-1.0, view_x=0.0):
     """Egocentric, normalised observation at the rear axle (rx, ry, yaw), written in place.
-    Partners and road-segment midpoints outside the view (`in_view`: view_cos the cosine of half
-    its angle, view_x its origin ahead of the rear axle; view_cos -1 sees all round) are left out."""
+    Partners and road-segment midpoints outside the view are left out (`in_view`: view_cos the
+    cosine of half its angle, view_x its origin ahead of the rear axle; -1 sees all round)."""
     c, s = np.cos(yaw), np.sin(yaw)
     gx, gy = goal_x - rx, goal_y - ry
     ego_obs[0] = (c * gx + s * gy) / POS_SCALE
