@@ -215,7 +215,6 @@ def test_a_limited_view_observes_only_what_lies_ahead_of_the_camera():
     pieces = [np.array([[x, y], [x + 5.0, y]]) for x in range(-50, 100, 5) for y in (0.0, 6.0)]
     roads = RoadGraph.from_polylines(pieces, [RoadType.LANE] * len(pieces))     # 5 m segments
     bank = pack_scenes([scene_with(agents, roads=roads)])
-    origin = 10.0 - PARAMS.rear_axle_offset + 1.9
     seen = {}
     for fov in (360.0, 90.0):
         sim = Simulator(bank, 1, SimConfig(max_roads=8, view_fov_deg=fov))
@@ -224,7 +223,7 @@ def test_a_limited_view_observes_only_what_lies_ahead_of_the_camera():
         xy = o.agents[0, o.agent_mask[0], :2] * POS_SCALE + [10.0 - PARAMS.rear_axle_offset, 0.0]
         seen[fov] = sorted(np.round(xy, 3).tolist())
         roads = o.roads[0, o.road_mask[0], :2] * POS_SCALE
-        ahead = roads[:, 0] - (origin - (10.0 - PARAMS.rear_axle_offset))
+        ahead = roads[:, 0] - SimConfig().view_origin_m       # ego frame -> view origin
         in_view = ahead >= np.cos(np.pi / 4) * np.hypot(ahead, roads[:, 1]) - 1e-6
         assert o.road_mask[0].sum() == 8                    # the slots are full either way
         assert in_view.all() == (fov == 90.0)               # all round: some lie behind

@@ -322,8 +322,7 @@ class Simulator:
                 c.lane_half_width_m, c.route_max_distance_m, c.goal_radius_m, self.resample_steps,
                 c.warmup_steps, c.agent_radius_m, c.route_window, c.goal_beyond_end_m,
                 c.goal_observation == 'command', _COMMAND.ahead_m, _COMMAND.turn_rad,
-                -1.0 if c.view_fov_deg >= 360.0 else math.cos(math.radians(c.view_fov_deg / 2)),
-                c.view_origin_m)
+                math.cos(math.radians(c.view_fov_deg / 2)), c.view_origin_m)
 
 
 @numba.njit(cache=True)
