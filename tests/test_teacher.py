@@ -171,6 +171,7 @@ def test_update_gradients_do_not_depend_on_the_chunk_split_or_the_worker_shards(
     # PPOTrainer.chunk only splits each minibatch's forward and backward passes, and with two
     # torch threads each pass runs in row shards on the worker threads (fused token kernels
     # there, torch's folded path in the collecting thread), the human-regularisation term too.
+    # (The rollouts run through the inference path, in one shard of 4 rows here.)
     bank = pack_scenes([_accelerating_scene(), scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])
     config = PPOConfig(num_envs=4, rollout_steps=16, minibatches=2, seed=3, bc_coef=0.5,
                        bc_batch=16)
@@ -195,6 +196,36 @@ def test_update_gradients_do_not_depend_on_the_chunk_split_or_the_worker_shards(
         for key in ('approx_kl', 'clipfrac', 'policy_loss', 'value_loss', 'entropy', 'bc_loss'):
             assert split_stats[-1][key] == pytest.approx(whole_stats[-1][key], rel=1e-4,
                                                          abs=1e-7)
+
+
+def test_the_fast_rollout_collects_what_the_module_would():
+    # PPOTrainer._rollout_policy: the attention teacher's rollout through AttentionInference,
+    # in row shards on two worker threads, with the running statistics refolded at each step.
+    # Same seed, same draws: the same rollout as the module's forward up to float32 rounding
+    # (relative 1e-4 here: the randomised weights make this small network ill-conditioned).
+    bank = pack_scenes([_accelerating_scene(), scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])
+    rollouts = []
+    torch.set_num_threads(2)
+    for fast in (False, True):
+        trainer = PPOTrainer(Simulator(bank, 8, SimConfig(max_agents=4, max_roads=8)),
+                             DenseRouteReward(), PPOConfig(num_envs=8, rollout_steps=96, seed=5),
+                             TeacherConfig(width=16, heads=2))
+        _randomised(trainer.model)
+        trainer.fast_rollout, trainer.min_shard_rows = fast, 4
+        assert len(trainer._shards(torch.arange(8), 1)) == 2
+        rollouts.append((trainer, trainer.collect()))
+    torch.set_num_threads(1)
+    (module, slow), (inference, quick) = rollouts
+    assert module._rollout_policy() is module.model
+    assert inference._rollout_policy() is not inference.model
+    names = ('obs', 'actions', 'log-probs', 'values', 'rewards', 'next values', 'ends')
+    for name, a, b in zip(names, slow, quick):
+        for x, y in zip(a, b):
+            for u, v in zip(*((x.values(), y.values()) if isinstance(x, dict) else ([x], [y]))):
+                torch.testing.assert_close(u, v, rtol=1e-3, atol=1e-3, msg=name)
+    assert any(e.any() for e in slow[6])            # a truncation's bootstrap is in there
+    for a, b in zip(module.model.state_dict().values(), inference.model.state_dict().values()):
+        torch.testing.assert_close(a, b)                  # the same running statistics
 
 
 def _observed_steps(envs: int, steps: int):
@@ -408,15 +439,31 @@ def test_attention_inference_equals_the_module_forward():
     road_type = torch.randint(-1, 10, (64, 7)).to(torch.int8)     # out of range: clamped
     obs = {'ego': torch.randn(64, 9), 'agents': torch.randn(64, 5, 7), 'agent_mask': agent_mask,
            'roads': torch.randn(64, 7, 7), 'road_type': road_type, 'road_mask': road_mask}
-    fast_mean, fast_log_std = AttentionInference(model)(obs)
+    fast = AttentionInference(model)
+    fast_mean, fast_log_std = fast(obs)
     with torch.no_grad():
-        mean, log_std, _, _ = model(obs)
-        exact = copy.deepcopy(model).double()(
-            {k: v.double() if v.is_floating_point() else v for k, v in obs.items()})[0]
+        mean, log_std, value, _ = model(obs)
+        double = {k: v.double() if v.is_floating_point() else v for k, v in obs.items()}
+        _, _, exact_value, _ = copy.deepcopy(model).double()(double)
+        exact = copy.deepcopy(model).double()(double)[0]
     # Float32 rounding: as close to the float64 forward as the module's own float32 forward.
     bound = 2 * (mean.double() - exact).abs().max() + 1e-6 * exact.abs().max()
     assert (fast_mean.double() - exact).abs().max() <= bound
     torch.testing.assert_close(fast_log_std, log_std)
+    both_mean, fast_value = fast.mean_and_value(obs)
+    assert torch.equal(both_mean, fast_mean)
+    value_bound = 2 * (value.double() - exact_value).abs().max() + 1e-6 * exact_value.abs().max()
+    assert (fast_value.double() - exact_value).abs().max() <= value_bound
+    # New input statistics refolded into the snapshot: what a fresh snapshot computes.
+    with torch.no_grad():
+        for norm in (model.ego_norm, model.agent_norm, model.road_norm):
+            norm.mean.add_(0.3)
+            norm.var.mul_(1.7)
+    fast.fold_normalisation(model)
+    fresh_mean, fresh_value = AttentionInference(model).mean_and_value(obs)
+    refolded_mean, refolded_value = fast.mean_and_value(obs)
+    assert torch.equal(refolded_mean, fresh_mean) and torch.equal(refolded_value, fresh_value)
+    assert not torch.allclose(refolded_mean, fast_mean, atol=1e-3)
 
 
 def test_folded_and_fused_attention_equal_the_reference_forward_and_its_gradients():

@@ -1,6 +1,7 @@
-"""Fast inference of a trained `AttentionTeacher`: its mean actions from the simulator's
-observation, equal to the module's forward up to float32 rounding at under a third of the cost
-(Lambda runs it 40 times per label; `scripts/opted bench teacher` times both).
+"""Fast inference of a trained `AttentionTeacher`: its mean actions (and values) from the
+simulator's observation, equal to the module's forward up to float32 rounding at under a third of
+the cost (Lambda runs it 40 times per label, PPO's rollout once per step; `scripts/opted bench
+teacher` times both).
 
 The cost of the module is in its agent and road tokens (32 + 64 per state): a token MLP (Linear,
 LayerNorm, GELU, Linear) and a single-query cross-attention over them. Rearranged, exactly:
@@ -105,18 +106,12 @@ class _AbsorbedTokens:
         w, h = last.weight.shape[0], attention.heads
         d = w // h
         dbl = lambda t: t.detach().double()                                      # noqa: E731
-        w1 = dbl(first.weight)[:, :features] / torch.sqrt(dbl(norm.var) + 1e-6)
-        b1 = dbl(first.bias) - w1 @ dbl(norm.mean)
+        # The token MLP's first Linear and LayerNorm, kept to refold a new normalisation into.
+        self._w1, self._b1 = dbl(first.weight).clone(), dbl(first.bias).clone()
+        self._gain, self.ln_bias = dbl(ln.weight).clone(), dbl(ln.bias).float().numpy().copy()
+        self.eps, self._features = np.float32(ln.eps), features
         self.categories = first.weight.shape[1] - features                  # road types, or 0
-        extra = dbl(first.weight)[:, features:] + b1[:, None] if self.categories else b1[:, None]
-        a = torch.cat([w1, extra], 1)                                      # (w, inputs)
-        a = a - a.mean(0, keepdim=True)
-        root = (torch.linalg.qr(a).R / math.sqrt(w)).t().float()
-        # Zero columns up to a multiple of 8 (whole vector registers; they add 0 to |R x'|^2).
-        self.root = F.pad(root, (0, -root.shape[1] % 8)).contiguous().numpy()
-        self.eps = np.float32(ln.eps)
-        self.first = (a * dbl(ln.weight)[:, None]).t().float().contiguous().numpy()  # (inputs, w)
-        self.ln_bias = dbl(ln.bias).float().numpy()
+        self.fold_normalisation(norm)
         self.heads, self.dim = h, d
         self.wq, self.bq = attention.q.weight.detach().clone(), attention.q.bias.detach().clone()
         wk, wv = dbl(attention.kv.weight)[:w], dbl(attention.kv.weight)[w:]
@@ -140,6 +135,20 @@ class _AbsorbedTokens:
         self.bias = (dbl(attention.out.weight) @ bv + dbl(attention.out.bias)
                      + value_real.sum(0)).float()
 
+    def fold_normalisation(self, norm: RunningNorm):
+        """(Re)fold the input normalisation into the first Linear and the LayerNorm's rows (the
+        part of the snapshot that depends on it; the attention's part does not)."""
+        f, w = self._features, self._w1.shape[0]
+        w1 = self._w1[:, :f] / torch.sqrt(norm.var.double() + 1e-6)
+        b1 = self._b1 - w1 @ norm.mean.double()
+        extra = self._w1[:, f:] + b1[:, None] if self.categories else b1[:, None]
+        a = torch.cat([w1, extra], 1)                                      # (w, inputs)
+        a = a - a.mean(0, keepdim=True)
+        root = (torch.linalg.qr(a).R / math.sqrt(w)).t().float()
+        # Zero columns up to a multiple of 8 (whole vector registers; they add 0 to |R x'|^2).
+        self.root = F.pad(root, (0, -root.shape[1] % 8)).contiguous().numpy()
+        self.first = (a * self._gain[:, None]).t().float().contiguous().numpy()  # (inputs, w)
+
     def __call__(self, query, x, mask, types=None):
         b = x.shape[0]
         types = np.zeros((1, 1), np.int8) if types is None else types.numpy()
@@ -158,35 +167,50 @@ def _detached(module: nn.Module) -> list[torch.Tensor]:
 
 
 class AttentionInference:
-    """Mean actions (normalised) and log-std of a trained AttentionTeacher, from a snapshot of its
-    weights: no autograd, no value head. Rebuild it after the weights change."""
+    """Mean actions (normalised), log-std and values of a trained AttentionTeacher, from a
+    snapshot of its weights, without autograd. Rebuild it after the weights change; after only
+    the input normalisation changed, `fold_normalisation` (PPO's rollout: its running statistics
+    move at every step, its weights stay for the whole rollout)."""
 
     def __init__(self, model: AttentionTeacher):
         with torch.no_grad():
-            norm = model.ego_norm
-            self.ego_mean, self.ego_std = norm.mean.clone(), torch.sqrt(norm.var + 1e-6)
             self.ego_enc = _detached(model.ego_enc)          # Linear, LayerNorm, Linear
             self.ego_eps = model.ego_enc[1].eps
             self.agents = _AbsorbedTokens(model.agent_norm, model.agent_enc, model.to_agents,
                                           AGENT_FEATURES)
             self.roads = _AbsorbedTokens(model.road_norm, model.road_enc, model.to_roads,
                                          ROAD_FEATURES)
-            self.trunk = _detached(model.trunk) + _detached(model.mean)
+            self.fold_normalisation(model)
+            self.trunk = _detached(model.trunk)
+            self.mean_head, self.value_head = _detached(model.mean), _detached(model.value)
             self.log_std = model.log_std.detach().clone()
+
+    @torch.no_grad()
+    def fold_normalisation(self, model: AttentionTeacher):
+        """Take the model's current input normalisation (its weights stay the snapshot's)."""
+        self.ego_mean = model.ego_norm.mean.clone()
+        self.ego_std = torch.sqrt(model.ego_norm.var + 1e-6)
+        self.agents.fold_normalisation(model.agent_norm)
+        self.roads.fold_normalisation(model.road_norm)
 
     @torch.inference_mode()
     def __call__(self, obs):
         """obs: the simulator's observation as CPU tensors (`ppo.obs_to_torch`) ->
         (mean (B, 2), log_std (2,)), normalised."""
-        return self._mean(obs), self.log_std
+        return F.linear(self._features(obs), *self.mean_head), self.log_std
 
-    def _mean(self, obs):
+    @torch.inference_mode()
+    def mean_and_value(self, obs):
+        """-> (mean (B, 2) normalised, value (B,)), the module's forward without its state."""
+        h = self._features(obs)
+        return F.linear(h, *self.mean_head), F.linear(h, *self.value_head).squeeze(-1)
+
+    def _features(self, obs):
         w1, b1, ln_w, ln_b, w2, b2 = self.ego_enc
         x = (obs['ego'] - self.ego_mean) / self.ego_std
         h = F.gelu(F.layer_norm(F.linear(x, w1, b1), (w1.shape[0],), ln_w, ln_b, self.ego_eps))
         ego = F.linear(h, w2, b2)
         a = self.agents(ego, obs['agents'], obs['agent_mask'])
         r = self.roads(ego, obs['roads'], obs['road_mask'], obs['road_type'])
-        t1, c1, t2, c2, wm, bm = self.trunk
-        h = F.gelu(F.linear(F.gelu(F.linear(torch.cat([ego, a, r], -1), t1, c1)), t2, c2))
-        return F.linear(h, wm, bm)
+        t1, c1, t2, c2 = self.trunk
+        return F.gelu(F.linear(F.gelu(F.linear(torch.cat([ego, a, r], -1), t1, c1)), t2, c2))

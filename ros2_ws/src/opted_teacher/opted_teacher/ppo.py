@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from opted_sim.simulator import SimState, Simulator
+from opted_teacher.inference import AttentionInference
 from opted_teacher.policy import (
     AttentionTeacher, TeacherConfig, build_teacher, gaussian_entropy, gaussian_log_prob,
     save_teacher, to_physical,
@@ -130,6 +131,11 @@ def obs_to_torch(obs) -> dict:
             'road_mask': torch.from_numpy(obs.road_mask)}
 
 
+def _statistics_key(norms) -> tuple:
+    """Changes whenever one of the running normalisations' statistics does."""
+    return tuple((id(t), t._version) for norm in norms for t in (norm.mean, norm.var))
+
+
 def _clone(obs: dict) -> dict:
     return {k: v.clone() for k, v in obs.items()}
 
@@ -145,6 +151,8 @@ class PPOTrainer:
     chunk: int | None = None
     # Rows a worker thread takes at least (`_shards`).
     min_shard_rows = 64
+    # The attention teacher's rollout forward through `AttentionInference` (`_rollout_policy`).
+    fast_rollout = True
 
     def __init__(self, sim: Simulator, reward_fn: Callable, config: PPOConfig = PPOConfig(),
                  teacher: TeacherConfig = TeacherConfig(), run_dir: str | os.PathLike | None = None):
@@ -264,17 +272,43 @@ class PPOTrainer:
                                reset_episode=True)
 
     # ------------------------------------------------------------------------------ rollout
+    def _rollout_policy(self) -> Callable:
+        """The rollout's forward, (obs, state) -> (mean, log_std, value, state). For the
+        attention teacher on the CPU (and `fast_rollout`): `AttentionInference`, built once per
+        rollout (its running input statistics are refolded at every step, as the module reads
+        them), over row shards on the worker threads (`_shards`); the module's forward up to
+        float32 rounding at about half its cost. Else the module."""
+        model = self.model
+        if not (self.fast_rollout and type(model) is AttentionTeacher
+                and next(model.parameters()).device.type == 'cpu'):
+            return model
+        fast, norms = AttentionInference(model), (model.ego_norm, model.agent_norm,
+                                                   model.road_norm)
+        folded = [_statistics_key(norms)]
+
+        def forward(obs, state):
+            if _statistics_key(norms) != folded[0]:
+                fast.fold_normalisation(model)
+                folded[0] = _statistics_key(norms)
+            parts = len(self._shards(torch.arange(len(obs['ego'])), 1))
+            split = [dict(zip(obs, values)) for values in
+                     zip(*(torch.tensor_split(v, parts) for v in obs.values()))]
+            means, values = zip(*run_parts(fast.mean_and_value, split))
+            return torch.cat(means), model.log_std, torch.cat(values), state
+        return forward
+
     @torch.no_grad()
     def collect(self):
         c, n = self.config, self.config.num_envs
         obs_buf, act_buf, logp_buf, val_buf, rew_buf, end_buf, state_buf = [], [], [], [], [], [], []
         final_values = []       # per step: V(final observation) of the envs truncated there, else 0
         obs = obs_to_torch(self.sim.obs)
+        policy = self._rollout_policy()
         for _ in range(c.rollout_steps):
             if c.update_normalisation:
                 self.model.update_normalisation(obs)
             state_buf.append(self.state)
-            mean, log_std, value, next_state = self.model(obs, self.state)
+            mean, log_std, value, next_state = policy(obs, self.state)
             action = mean + log_std.exp() * torch.randn_like(mean)
             obs_buf.append(_clone(obs))
             act_buf.append(action)
@@ -289,7 +323,7 @@ class PPOTrainer:
                 rows = np.nonzero(truncated)[0]
                 final_obs = {k: v[rows] for k, v in obs_to_torch(self.sim.obs).items()}
                 final_state = None if next_state is None else tuple(s[rows] for s in next_state)
-                final[rows] = self.model(final_obs, final_state)[2]
+                final[rows] = policy(final_obs, final_state)[2]
             rew_buf.append(reward)
             end_buf.append(torch.from_numpy(end).float())
             final_values.append(final)
@@ -301,7 +335,7 @@ class PPOTrainer:
                 self.reset_envs(done)
                 next_state = self._reset_state(next_state, torch.from_numpy(end))
             obs, self.state = obs_to_torch(self.sim.obs), next_state
-        last_value = self.model(obs, self.state)[2]
+        last_value = policy(obs, self.state)[2]
         # V(s_{t+1}) of the same episode: the next step's value where the episode goes on, the
         # truncation bootstrap where it was cut, 0 where it terminated.
         ends = torch.stack(end_buf)
