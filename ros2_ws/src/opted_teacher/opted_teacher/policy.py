@@ -121,25 +121,29 @@ class CrossAttention(nn.Module):
 
     def _scores(self, query, last: nn.Linear):
         """Per head: the score vector g_h over hidden features (B, h, w), the valid tokens'
-        offset (B, h) and the null token's score (B, h) (`folded`)."""
+        offset (B, h) and the null token's score (B, h) (`folded`). The key projection is
+        multiplied into the last Linear once per call ((h, d, w) products of the weights), so a
+        row costs h d w multiply-adds instead of h d w + h w w."""
         w, h = last.weight.shape[0], self.heads
         d = w // h
         wk, bk = self.kv.weight[:w].view(h, d, w), self.kv.bias[:w].view(h, d)
         q = self.q(query).view(-1, h, d) * (1.0 / math.sqrt(d))
-        qk = torch.einsum('bhd,hdi->bhi', q, wk)          # (B, h, w): score over a token t
         shift = (q * bk).sum(-1)                            # (B, h), every token's bk term
-        return qk @ last.weight, shift + qk @ last.bias, shift + qk @ self.null.reshape(w)
+        g = torch.einsum('bhd,hdi->bhi', q, wk @ last.weight)
+        return g, shift + (q * (wk @ last.bias)).sum(-1), \
+            shift + (q * (wk @ self.null.reshape(w))).sum(-1)
 
     def _mix(self, pooled, p_null, last: nn.Linear):
         """The attention's output from the pooled hidden features (B, h, w) and the null token's
-        weights (B, h) (`folded`)."""
+        weights (B, h) (`folded`): head h's value is Wv_h (W2 pooled_h + (1 - p_h0) b2 + p_h0
+        null) + bv_h, with Wv_h W2 multiplied once per call (as in `_scores`)."""
         b, h, w = pooled.shape
         d = w // h
         wv, bv = self.kv.weight[w:].view(h, d, w), self.kv.bias[w:]
         p_null = p_null[..., None]                          # (B, h, 1)
-        mixed = pooled @ last.weight.t() + (1 - p_null) * last.bias + p_null * self.null.reshape(w)
-        out = torch.einsum('bhi,hdi->bhd', mixed, wv).reshape(b, w) + bv
-        return self.out(out)
+        out = torch.einsum('bhi,hdi->bhd', pooled, wv @ last.weight) \
+            + (1 - p_null) * (wv @ last.bias) + p_null * (wv @ self.null.reshape(w))
+        return self.out(out.reshape(b, w) + bv)
 
 
 class _PooledAttention(torch.autograd.Function):
