@@ -256,3 +256,24 @@ def test_a_run_recorded_before_train_backbone_existed_still_resumes(tmp_path):
     trainer(OptedConfig(epochs=1)).restore(tmp_path / 'old.pt')
     with pytest.raises(ValueError, match='another OptedConfig'):
         trainer(OptedConfig(epochs=1, train_backbone=True)).restore(tmp_path / 'old.pt')
+
+
+def test_finetune_teacher_log_labels_with_the_logged_actions_and_a_checkpoint_with_its_teacher():
+    from pathlib import Path
+
+    from opted_teacher.lambda_labeller import TorchTeacher
+    from opted_trainer.finetune import DEFAULT_TEACHER, _labeller
+    scene = scene_with([], ego_speed=6.0, steps=81)
+    bank = pack_scenes([scene])
+    config = OptedConfig(label_horizon_steps=20)
+    log = _labeller(Path('log'), bank, config)
+    assert isinstance(log.teacher, LogReplayTeacher) and log.horizon_steps == 20
+    # At a logged state its plan is the log's own continuation (6 m/s straight ahead).
+    sim = Simulator(bank, 1)
+    labels = log.label(np.zeros(2, np.int64), np.array([10, 30]),
+                       sim.log_ego_state(np.zeros(2, np.int64), np.array([10, 30])),
+                       np.array([0.5, 1.0, 2.0]))
+    np.testing.assert_allclose(labels.waypoints[:, :, 0], [[3.0, 6.0, 12.0]] * 2, atol=0.05)
+    np.testing.assert_allclose(labels.waypoints[:, :, 1], 0.0, atol=0.05)
+    learned = _labeller(DEFAULT_TEACHER, bank, config)
+    assert isinstance(learned.teacher, TorchTeacher) and learned.horizon_steps == 20

@@ -24,25 +24,40 @@ from opted_sim.paths import repo_root
 from opted_sim.render.rasterizer import Rasterizer
 from opted_sim.run_folder import pin_settings, save_figure
 from opted_sim.scenes.sources import load_scene_set
+from opted_sim.simulator import SimConfig, Simulator
 from opted_student.driver import CameraStudentDriver, score_student
 from opted_student.models import load_student, save_student
-from opted_teacher.lambda_labeller import lambda_from_checkpoint
+from opted_teacher.lambda_labeller import Lambda, LogReplayTeacher, lambda_from_checkpoint
 from opted_trainer.opted import (DECODER_LOSSES, IMPLIED_CONFIG, LABEL_WINDOWS, METHODS,
                                  OptedConfig, OptedTrainer)
 
 REPO = repo_root()
 DEFAULT_TEACHER = REPO / 'checkpoints' / 'teacher-attention' / 'teacher.pt'
 DEFAULT_STUDENT = REPO / 'checkpoints' / 'student-ltf' / 'student.pt'
+LOG_TEACHER = 'log'
 CONFIG_FLAGS = ('method', 'scenes_per_iteration', 'buffer_rollouts', 'epochs',
                 'updates_per_iteration', 'batch', 'lr', 'consumed_s', 'consumed_weight',
                 'label_window', 'label_goal_beyond_m', 'decoder_loss', 'train_backbone', 'seed')
+
+
+def _labeller(teacher: Path, bank, config: OptedConfig) -> Lambda:
+    """Lambda over `bank` with the teacher of a checkpoint, or with `LogReplayTeacher` for
+    '--teacher log' (in the default simulator settings; it reads no observation)."""
+    if str(teacher) == LOG_TEACHER:
+        return Lambda(Simulator(bank, 1, SimConfig()), LogReplayTeacher(),
+                      config.label_horizon_steps)
+    return lambda_from_checkpoint(teacher, bank, config.label_horizon_steps,
+                                  goal_beyond_end_m=config.label_goal_override)
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog='opted finetune', description=__doc__.splitlines()[0])
     p.add_argument('--run-dir', type=Path, required=True, help='run folder (resumes if present)')
     p.add_argument('--student', type=Path, default=DEFAULT_STUDENT, help='student checkpoint')
-    p.add_argument('--teacher', type=Path, default=DEFAULT_TEACHER, help='teacher checkpoint')
+    p.add_argument('--teacher', type=Path, default=DEFAULT_TEACHER,
+                   help=f"teacher checkpoint; '{LOG_TEACHER}': the log-replaying reference teacher "
+                        '(the logged actions driven from the student\'s state; an ablation that '
+                        'keeps all of OPTED but the learned teacher)')
     p.add_argument('--scenes', default='womd:train', help='training scene set')
     p.add_argument('--eval-scenes', default='', help='score before and after on this set')
     p.add_argument('--iterations', type=int, default=0,
@@ -105,9 +120,7 @@ def main(argv=None) -> int:
     eval_scenes = load_scene_set(args.eval_scenes) if args.eval_scenes else []
     renderer = Rasterizer(scenes + eval_scenes)
     bank = pack_scenes(scenes, BankConfig())
-    labeller = lambda_from_checkpoint(args.teacher, bank, config.label_horizon_steps,
-                                      goal_beyond_end_m=config.label_goal_override) \
-        if config.method == 'opted' else None
+    labeller = _labeller(args.teacher, bank, config) if config.method == 'opted' else None
     mpc = MPCConfig(friction_circle=args.friction_circle)
     trainer = OptedTrainer(model, CameraStudentDriver(model, renderer, mpc), labeller, bank,
                            config)
