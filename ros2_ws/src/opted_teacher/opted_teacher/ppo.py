@@ -277,7 +277,7 @@ class PPOTrainer:
         attention teacher on the CPU (and `fast_rollout`): `AttentionInference`, built once per
         rollout (its running input statistics are refolded at every step, as the module reads
         them), over row shards on the worker threads (`_shards`); the module's forward up to
-        float32 rounding at about half its cost. Else the module."""
+        float32 rounding at about two thirds of its cost within a rollout. Else the module."""
         model = self.model
         if not (self.fast_rollout and type(model) is AttentionTeacher
                 and next(model.parameters()).device.type == 'cpu'):
