@@ -454,12 +454,13 @@ def label_gap_experiment(argv=None) -> int:
     config = OptedConfig()
     alpha = horizon_weights(times, config.consumed_s, config.consumed_weight)
     rows = {}
+    teachers = args.teachers.split(',')
+    names = checkpoint_names(teachers)
     for spec in args.scenes.split(','):
         bank = pack_scenes(load_scene_set(spec))
-        for teacher in args.teachers.split(','):
+        for teacher, name in zip(teachers, names):
             labeller = lambda_from_checkpoint(teacher, bank, config.label_horizon_steps)
-            rows[f'{spec}: {Path(teacher).name}'] = diag.labels_against_log(
-                labeller, times, alpha, args.stride)
+            rows[f'{spec}: {name}'] = diag.labels_against_log(labeller, times, alpha, args.stride)
     columns = [metrics.Column('states', 'States', 1.0, 0),
                metrics.Column('l1_m', 'Weighted L1 to the log (m)', 1.0, 2),
                metrics.Column('dx_last_m', f'Median |dx| at {times[-1]:g} s (m)', 1.0, 2),
@@ -472,6 +473,13 @@ def label_gap_experiment(argv=None) -> int:
                  "weighted L1 is Eq. 3's figure between the teacher's label and the log.",
                  columns, first='Scenes: teacher')
     return 0
+
+
+def checkpoint_names(paths: list[str]) -> list[str]:
+    """Row names for checkpoints: each file's name, or its path as given where two share a
+    name (every run folder's `teacher.pt`)."""
+    names = [Path(p).name for p in paths]
+    return [n if names.count(n) == 1 else p for n, p in zip(names, paths)]
 
 
 def controller_experiment(argv=None) -> int:
