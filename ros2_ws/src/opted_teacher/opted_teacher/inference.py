@@ -162,6 +162,11 @@ class _AbsorbedTokens:
         return out.addmm_(p_null, self.value_null)
 
 
+def tensor_versions(tensors) -> tuple:
+    """A key that changes whenever one of `tensors` is replaced or modified in place."""
+    return tuple((id(t), t._version) for t in tensors)
+
+
 def _detached(module: nn.Module) -> list[torch.Tensor]:
     return [p.detach().clone() for p in module.parameters()]
 
@@ -180,6 +185,7 @@ class AttentionInference:
                                           AGENT_FEATURES)
             self.roads = _AbsorbedTokens(model.road_norm, model.road_enc, model.to_roads,
                                          ROAD_FEATURES)
+            self._folded = None                      # tensor_versions of the statistics folded
             self.fold_normalisation(model)
             self.trunk = _detached(model.trunk)
             self.mean_head, self.value_head = _detached(model.mean), _detached(model.value)
@@ -187,7 +193,13 @@ class AttentionInference:
 
     @torch.no_grad()
     def fold_normalisation(self, model: AttentionTeacher):
-        """Take the model's current input normalisation (its weights stay the snapshot's)."""
+        """Take the model's current input normalisation (its weights stay the snapshot's); free
+        when the running statistics have not moved since the last fold."""
+        norms = (model.ego_norm, model.agent_norm, model.road_norm)
+        key = tensor_versions(t for norm in norms for t in (norm.mean, norm.var))
+        if key == self._folded:
+            return
+        self._folded = key
         self.ego_mean = model.ego_norm.mean.clone()
         self.ego_std = torch.sqrt(model.ego_norm.var + 1e-6)
         self.agents.fold_normalisation(model.agent_norm)

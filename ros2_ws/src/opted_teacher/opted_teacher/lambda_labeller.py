@@ -20,7 +20,7 @@ import torch
 
 from opted_sim.bank import with_agents
 from opted_sim.simulator import SimConfig, Simulator
-from opted_teacher.inference import AttentionInference
+from opted_teacher.inference import AttentionInference, tensor_versions
 from opted_teacher.labeller import (
     LabelBatch, LabelRequestError, StudentStates, UnknownSceneError, validate_times,
 )
@@ -60,7 +60,7 @@ class TorchTeacher:
         if type(self.model) is not AttentionTeacher:
             return None
         tensors = [*self.model.parameters(), *self.model.buffers()]
-        key = tuple((id(t), t._version) for t in tensors)
+        key = tensor_versions(tensors)
         if key != self._fast_key:
             self._fast, self._fast_key = AttentionInference(self.model), key
         return self._fast

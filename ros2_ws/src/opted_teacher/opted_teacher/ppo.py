@@ -131,11 +131,6 @@ def obs_to_torch(obs) -> dict:
             'road_mask': torch.from_numpy(obs.road_mask)}
 
 
-def _statistics_key(norms) -> tuple:
-    """Changes whenever one of the running normalisations' statistics does."""
-    return tuple((id(t), t._version) for norm in norms for t in (norm.mean, norm.var))
-
-
 def _clone(obs: dict) -> dict:
     return {k: v.clone() for k, v in obs.items()}
 
@@ -275,21 +270,17 @@ class PPOTrainer:
     def _rollout_policy(self) -> Callable:
         """The rollout's forward, (obs, state) -> (mean, log_std, value, state). For the
         attention teacher on the CPU (and `fast_rollout`): `AttentionInference`, built once per
-        rollout (its running input statistics are refolded at every step, as the module reads
+        rollout (its running input statistics refolded whenever they move, as the module reads
         them), over row shards on the worker threads (`_shards`); the module's forward up to
         float32 rounding at about two thirds of its cost within a rollout. Else the module."""
         model = self.model
         if not (self.fast_rollout and type(model) is AttentionTeacher
                 and next(model.parameters()).device.type == 'cpu'):
             return model
-        fast, norms = AttentionInference(model), (model.ego_norm, model.agent_norm,
-                                                   model.road_norm)
-        folded = [_statistics_key(norms)]
+        fast = AttentionInference(model)
 
         def forward(obs, state):
-            if _statistics_key(norms) != folded[0]:
-                fast.fold_normalisation(model)
-                folded[0] = _statistics_key(norms)
+            fast.fold_normalisation(model)          # (only where the statistics moved)
             parts = len(self._shards(torch.arange(len(obs['ego'])), 1))
             split = [dict(zip(obs, values)) for values in
                      zip(*(torch.tensor_split(v, parts) for v in obs.values()))]
