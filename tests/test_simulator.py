@@ -250,6 +250,37 @@ def test_fork_copies_state_and_leaves_the_parent_alone():
     np.testing.assert_allclose(child.state.ego[1], child.state.ego[2])
 
 
+def test_shards_stepped_in_threads_write_what_the_whole_simulator_would():
+    from concurrent.futures import ThreadPoolExecutor
+    bank = pack_scenes([scene_with([(60.0, 0.0, 0.0, 4.0, 2.0)]),
+                        scene_with([(20.0, 3.0, 0.1, 4.0, 2.0)], steps=30)])
+    whole, sharded = Simulator(bank, 6), Simulator(bank, 6)
+    actions = np.random.default_rng(0).uniform(-1, 1, (50, 6, 2)) * [2.0, 0.1]
+    ends = np.zeros((50, 6), bool)
+    for sim in (whole, sharded):
+        sim.reset(np.array([0, 1, 0, 1, 1, 0]))
+    for t in range(50):
+        _, _, _, truncated = whole.step(actions[t])
+        whole.reset(np.zeros(truncated.sum(), np.int64), envs=np.nonzero(truncated)[0])
+        ends[t] = truncated
+    parts = [sharded.shard(0, 2), sharded.shard(2, 6)]
+
+    def drive(part, lo):
+        for t in range(50):
+            _, _, _, truncated = part.step(actions[t, lo:lo + part.num_envs])
+            assert np.array_equal(truncated, ends[t, lo:lo + part.num_envs])
+            part.reset(np.zeros(truncated.sum(), np.int64), envs=np.nonzero(truncated)[0])
+    with ThreadPoolExecutor(2) as pool:
+        [f.result() for f in [pool.submit(drive, p, lo) for p, lo in zip(parts, (0, 2))]]
+    assert ends.any()                                   # the short scene's episodes were reset
+    for name in ('ego', 't', 'scene', 'rc', 'start'):
+        np.testing.assert_array_equal(getattr(sharded.state, name), getattr(whole.state, name))
+    np.testing.assert_array_equal(sharded.obs.roads, whole.obs.roads)
+    np.testing.assert_array_equal(sharded.measurements.progress, whole.measurements.progress)
+    with pytest.raises(ValueError, match='rows 4..7'):
+        whole.shard(4, 7)
+
+
 def test_truncation_at_the_end_of_the_log_and_no_termination():
     sim = sim_for([(EGO_LENGTH / 2 + 1.5, 0.0, 0.0, 4.0, 2.0)])
     place(sim, 0.0, 0.0, step=88)

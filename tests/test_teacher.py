@@ -198,34 +198,39 @@ def test_update_gradients_do_not_depend_on_the_chunk_split_or_the_worker_shards(
                                                          abs=1e-7)
 
 
-def test_the_fast_rollout_collects_what_the_module_would():
-    # PPOTrainer._rollout_policy: the attention teacher's rollout through AttentionInference,
-    # in row shards on two worker threads, with the running statistics refolded at each step.
-    # Same seed, same draws: the same rollout as the module's forward up to float32 rounding
-    # (relative 1e-4 here: the randomised weights make this small network ill-conditioned).
+def test_the_fast_rollout_collects_what_the_module_would_in_any_number_of_shards():
+    # PPOTrainer.collect: the envs in row shards on two worker threads (each a Simulator.shard,
+    # stepped and reset by its thread), the attention teacher through AttentionInference
+    # (_rollout_policy). Every draw is made per env before the rollout, so the same seed gives
+    # the same rollout as the module's forward on one thread, up to float32 rounding (relative
+    # 1e-4 here: the randomised weights make this small network ill-conditioned).
     bank = pack_scenes([_accelerating_scene(), scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])
     rollouts = []
-    torch.set_num_threads(2)
-    for fast in (False, True):
+    for fast, threads in ((False, 1), (True, 2), (False, 2)):
+        torch.set_num_threads(threads)
         trainer = PPOTrainer(Simulator(bank, 8, SimConfig(max_agents=4, max_roads=8)),
                              DenseRouteReward(), PPOConfig(num_envs=8, rollout_steps=96, seed=5),
                              TeacherConfig(width=16, heads=2))
         _randomised(trainer.model)
         trainer.fast_rollout, trainer.min_shard_rows = fast, 4
-        assert len(trainer._shards(torch.arange(8), 1)) == 2
-        rollouts.append((trainer, trainer.collect()))
+        assert len(trainer._shards(torch.arange(8), 1)) == threads
+        rollouts.append((trainer, trainer.collect(), trainer.sim.state.copy()))
     torch.set_num_threads(1)
-    (module, slow), (inference, quick) = rollouts
+    (module, slow, end_state), *others = rollouts
     assert module._rollout_policy() is module.model
-    assert inference._rollout_policy() is not inference.model
-    names = ('obs', 'actions', 'log-probs', 'values', 'rewards', 'next values', 'ends')
-    for name, a, b in zip(names, slow, quick):
-        for x, y in zip(a, b):
-            for u, v in zip(*((x.values(), y.values()) if isinstance(x, dict) else ([x], [y]))):
-                torch.testing.assert_close(u, v, rtol=1e-3, atol=1e-3, msg=name)
-    assert any(e.any() for e in slow[6])            # a truncation's bootstrap is in there
-    for a, b in zip(module.model.state_dict().values(), inference.model.state_dict().values()):
-        torch.testing.assert_close(a, b)                  # the same running statistics
+    assert others[0][0]._rollout_policy() is not others[0][0].model
+    assert slow.ends.sum() > 0                         # truncations and their bootstraps
+    for trainer, quick, state in others:
+        for name in ('actions', 'log_probs', 'values', 'rewards', 'next_values', 'ends'):
+            torch.testing.assert_close(getattr(slow, name), getattr(quick, name), rtol=1e-3,
+                                       atol=1e-3, msg=name)
+        for key, value in slow.obs.items():
+            torch.testing.assert_close(value, quick.obs[key], rtol=1e-3, atol=1e-3, msg=key)
+        np.testing.assert_array_equal(state.scene, end_state.scene)    # the same resets
+        np.testing.assert_allclose(state.ego, end_state.ego, rtol=1e-3, atol=1e-3)
+        assert trainer.finished_returns == pytest.approx(module.finished_returns, rel=1e-3)
+        for a, b in zip(module.model.state_dict().values(), trainer.model.state_dict().values()):
+            torch.testing.assert_close(a, b)              # the same running statistics
 
 
 def _observed_steps(envs: int, steps: int):
@@ -343,11 +348,23 @@ def test_value_warmup_moves_only_the_value_head_and_fits_it():
                          DenseRouteReward(), config, TeacherConfig(width=16, heads=2))
     # (parameters: the input normalisers' running statistics update as in any iteration)
     start = {k: v.detach().clone() for k, v in trainer.model.named_parameters()}
-    losses = [trainer.train_iteration()['value_loss'] for _ in range(2)]
+    rollout = trainer.collect()
+    _, returns = gae(rollout.rewards, rollout.values, rollout.next_values, rollout.ends,
+                     config.gamma, config.gae_lambda)
+
+    def value_error():          # on this rollout's states, against its returns
+        with torch.no_grad():
+            value = trainer.model({k: v.flatten(0, 1) for k, v in rollout.obs.items()}, None)[2]
+        return float(((value - returns.flatten()) ** 2).mean())
+    errors = [value_error()]
+    for _ in range(2):                              # the two warm-up iterations
+        trainer.update(rollout)
+        trainer.iteration += 1
+        errors.append(value_error())
     after = dict(trainer.model.named_parameters())
     moved = {k for k in start if not torch.equal(start[k], after[k])}
     assert moved and all(k.startswith('value.') for k in moved), moved
-    assert losses[1] < losses[0]
+    assert errors[2] < errors[1] < errors[0], errors
     trainer.train_iteration()                       # warm-up over: the policy learns too
     assert any(not torch.equal(start[k], v) for k, v in trainer.model.named_parameters()
                if not k.startswith('value.'))

@@ -266,20 +266,39 @@ class Simulator:
         `goal_first` reads False there (the goal was counted on the step that reached it)."""
         _refresh_kernel(np.arange(self.num_envs), False, False, *self._args())
 
+    def _sibling(self, num_envs: int) -> 'Simulator':
+        """A simulator of `num_envs` envs sharing this one's bank, settings and log actions,
+        with its own scratch buffers and (still unset) state, measurements and observation."""
+        other = Simulator.__new__(Simulator)
+        other.bank, other.config, other.vehicle = self.bank, self.config, self.vehicle
+        other.expert_actions, other.expert_ok = self.expert_actions, self.expert_ok
+        other.resample_steps, other.long_scene = self.resample_steps, self.long_scene
+        other.num_envs, other._cached_args = num_envs, None
+        return other
+
     def fork(self, rows: np.ndarray) -> 'Simulator':
         """A new simulator over the same bank whose envs copy `rows` of this one's state."""
         rows = np.asarray(rows, np.int64)
-        child = Simulator.__new__(Simulator)
-        child.bank, child.config, child.vehicle = self.bank, self.config, self.vehicle
-        child.expert_actions, child.expert_ok = self.expert_actions, self.expert_ok
-        child.resample_steps, child.long_scene = self.resample_steps, self.long_scene
-        child.num_envs = len(rows)
+        child = self._sibling(len(rows))
         child.state = self.state.take(rows)
         child.measurements = Measurements.empty(child.num_envs)
         child.obs = Observation.empty(child.num_envs, self.config.max_agents, self.config.max_roads)
-        child._cached_args = None
         _refresh_kernel(np.arange(child.num_envs), False, False, *child._args())
         return child
+
+    def shard(self, lo: int, hi: int) -> 'Simulator':
+        """A simulator of this one's envs lo..hi-1 (envs 0.. there): its state, measurements and
+        observation are views of those rows, so its steps and resets write into this simulator.
+        It keeps its own scratch buffers: shards over disjoint rows may step in parallel threads
+        (the kernels release the GIL)."""
+        if not 0 <= lo < hi <= self.num_envs:
+            raise ValueError(f'shard: rows {lo}..{hi} outside 0..{self.num_envs}')
+        part = self._sibling(hi - lo)
+        for name in ('state', 'measurements', 'obs'):
+            whole = getattr(self, name)
+            setattr(part, name, type(whole)(**{f.name: getattr(whole, f.name)[lo:hi]
+                                               for f in dataclasses.fields(whole)}))
+        return part
 
     def step(self, actions: np.ndarray) -> tuple[Observation, Measurements, np.ndarray, np.ndarray]:
         """Apply (N, 2) actions (acceleration, steering; clipped to the vehicle bounds).

@@ -131,8 +131,22 @@ def obs_to_torch(obs) -> dict:
             'road_mask': torch.from_numpy(obs.road_mask)}
 
 
-def _clone(obs: dict) -> dict:
-    return {k: v.clone() for k, v in obs.items()}
+# Uniforms per reset (`PPOTrainer.reset_envs`): scene, start step, perturbed?, side, yaw.
+RESET_DRAWS = 5
+
+
+@dataclass
+class Rollout:
+    """What `PPOTrainer.collect` gathers: (T, N, ...) tensors over T steps of N envs."""
+
+    obs: dict                   # obs_to_torch's keys, each (T, N, ...)
+    actions: torch.Tensor       # (T, N, 2) normalised actions taken
+    log_probs: torch.Tensor     # (T, N) their log-probabilities under the rollout's policy
+    values: torch.Tensor        # (T, N) V(s_t)
+    rewards: torch.Tensor       # (T, N)
+    next_values: torch.Tensor   # (T, N) V(s_{t+1}) of the same episode (`gae`)
+    ends: torch.Tensor          # (T, N) 1.0 where the episode ended at step t
+    states: tuple | None        # recurrent baselines: the (detached) state before each step
 
 
 class PPOTrainer:
@@ -235,44 +249,53 @@ class PPOTrainer:
         return torch.stack([logged for _, logged in results]).sum(0)
 
     def _draw(self, count: int) -> np.ndarray:
-        return self.rng.integers(0, self.sim.bank.num_scenes, count)
+        """(count, RESET_DRAWS) uniforms in [0, 1) from the run's rng: what `reset_envs` draws
+        its scenes, start steps and perturbations from."""
+        return self.rng.random((count, RESET_DRAWS))
 
-    def reset_envs(self, envs: np.ndarray) -> None:
-        """Start new episodes in `envs`: drawn scenes, at the first log step or (random_start_s)
-        at a drawn one."""
-        scenes = self._draw(len(envs))
-        c, dt = self.config, self.sim.config.dt
+    def reset_envs(self, envs: np.ndarray, draws: np.ndarray | None = None,
+                   sim: Simulator | None = None) -> None:
+        """Start new episodes in `envs` of `sim` (default: the trainer's): a scene drawn
+        uniformly, at the first log step or (random_start_s) at a drawn one, and a drawn
+        `perturb_fraction` of them moved off the log. draws: (len(envs), RESET_DRAWS) uniforms in
+        [0, 1) (default: `_draw`), so a rollout can hand each env its own."""
+        sim = self.sim if sim is None else sim
+        envs = np.asarray(envs, np.int64)
+        u = self._draw(len(envs)) if draws is None else draws
+        count = sim.bank.num_scenes
+        scenes = np.minimum((u[:, 0] * count).astype(np.int64), count - 1)
+        c, dt = self.config, sim.config.dt
         if c.random_start_s <= 0:
-            self.sim.reset(scenes, envs=envs)
+            sim.reset(scenes, envs=envs)
         else:
             keep = int(round(c.min_episode_s / dt))
-            latest = np.clip(self.sim.bank.num_steps[scenes] - 1 - keep, 0,
+            latest = np.clip(sim.bank.num_steps[scenes] - 1 - keep, 0,
                              int(round(c.random_start_s / dt)))
-            self.sim.reset(scenes, self.rng.integers(0, latest + 1), envs=envs)
+            sim.reset(scenes, np.minimum((u[:, 1] * (latest + 1)).astype(np.int64), latest),
+                      envs=envs)
         if c.perturb_fraction > 0:
-            self._perturb_starts(np.asarray(envs, np.int64))
+            moved = u[:, 2] < c.perturb_fraction
+            self._perturb_starts(sim, envs[moved], u[moved, 3:])
 
-    def _perturb_starts(self, envs: np.ndarray) -> None:
-        """Move a drawn `perturb_fraction` of freshly reset `envs` off their logged start."""
-        c, st = self.config, self.sim.state
-        moved = envs[self.rng.random(len(envs)) < c.perturb_fraction]
-        if not len(moved):
+    def _perturb_starts(self, sim: Simulator, envs: np.ndarray, u: np.ndarray) -> None:
+        """Move freshly reset `envs` off their logged start: sideways and turned by (2 u - 1)
+        times perturb_lateral_m and perturb_yaw_rad, u (len(envs), 2) uniforms."""
+        if not len(envs):
             return
-        ego = st.ego[moved].copy()
-        side = self.rng.uniform(-c.perturb_lateral_m, c.perturb_lateral_m, len(moved))
+        c, st = self.config, sim.state
+        ego = st.ego[envs].copy()
+        side = (2.0 * u[:, 0] - 1.0) * c.perturb_lateral_m
         ego[:, 0] -= side * np.sin(ego[:, 2])
         ego[:, 1] += side * np.cos(ego[:, 2])
-        ego[:, 2] += self.rng.uniform(-c.perturb_yaw_rad, c.perturb_yaw_rad, len(moved))
-        self.sim.set_ego_state(moved, st.scene[moved].copy(), st.t[moved].copy(), ego,
-                               reset_episode=True)
+        ego[:, 2] += (2.0 * u[:, 1] - 1.0) * c.perturb_yaw_rad
+        sim.set_ego_state(envs, st.scene[envs].copy(), st.t[envs].copy(), ego, reset_episode=True)
 
     # ------------------------------------------------------------------------------ rollout
     def _rollout_policy(self) -> Callable:
         """The rollout's forward, (obs, state) -> (mean, log_std, value, state). For the
         attention teacher on the CPU (and `fast_rollout`): `AttentionInference`, built once per
-        rollout (its running input statistics refolded whenever they move, as the module reads
-        them), over row shards on the worker threads (`_shards`); the module's forward up to
-        float32 rounding at about two thirds of its cost within a rollout. Else the module."""
+        rollout with the input statistics of that moment (`collect`); the module's forward up to
+        float32 rounding at about two thirds of its cost. Else the module."""
         model = self.model
         if not (self.fast_rollout and type(model) is AttentionTeacher
                 and next(model.parameters()).device.type == 'cpu'):
@@ -280,60 +303,96 @@ class PPOTrainer:
         fast = AttentionInference(model)
 
         def forward(obs, state):
-            fast.fold_normalisation(model)          # (only where the statistics moved)
-            parts = len(self._shards(torch.arange(len(obs['ego'])), 1))
-            split = [dict(zip(obs, values)) for values in
-                     zip(*(torch.tensor_split(v, parts) for v in obs.values()))]
-            means, values = zip(*run_parts(fast.mean_and_value, split))
-            return torch.cat(means), model.log_std, torch.cat(values), state
+            mean, value = fast.mean_and_value(obs)
+            return mean, model.log_std, value, state
         return forward
 
     @torch.no_grad()
-    def collect(self):
-        c, n = self.config, self.config.num_envs
-        obs_buf, act_buf, logp_buf, val_buf, rew_buf, end_buf, state_buf = [], [], [], [], [], [], []
-        final_values = []       # per step: V(final observation) of the envs truncated there, else 0
-        obs = obs_to_torch(self.sim.obs)
+    def collect(self) -> Rollout:
+        """`rollout_steps` steps of every env. The envs run in row shards on the worker threads
+        (`_shards`; each shard a `Simulator.shard` of its rows, stepped, reset and run through
+        the policy by its thread for the whole rollout). Everything random is drawn here first,
+        per env: the action noise from torch's generator, the resets' draws from the run's rng,
+        so the rollout does not depend on the number of shards. The input statistics move with
+        the rollout's first observations before it and with the others after it: the whole
+        rollout runs on the statistics of its start."""
+        c, n, steps = self.config, self.config.num_envs, self.config.rollout_steps
+        first = obs_to_torch(self.sim.obs)
+        if c.update_normalisation:
+            self.model.update_normalisation(first)
+        out = Rollout(
+            obs={k: torch.empty((steps, *v.shape), dtype=v.dtype) for k, v in first.items()},
+            actions=torch.empty(steps, n, 2), log_probs=torch.empty(steps, n),
+            values=torch.empty(steps, n), rewards=torch.empty(steps, n),
+            next_values=torch.empty(steps, n), ends=torch.empty(steps, n),
+            states=None if self.state is None else
+            tuple(torch.empty(steps, *s.shape) for s in self.state))
+        noise = torch.randn(steps, n, 2)
+        draws = self._draw(n * steps).reshape(n, steps, RESET_DRAWS)
         policy = self._rollout_policy()
-        for _ in range(c.rollout_steps):
-            if c.update_normalisation:
-                self.model.update_normalisation(obs)
-            state_buf.append(self.state)
-            mean, log_std, value, next_state = policy(obs, self.state)
-            action = mean + log_std.exp() * torch.randn_like(mean)
-            obs_buf.append(_clone(obs))
-            act_buf.append(action)
-            logp_buf.append(gaussian_log_prob(mean, log_std, action))
-            val_buf.append(value)
-            _, m, terminated, truncated = self.sim.step(to_physical(action).double().numpy())
-            reward = torch.from_numpy(self.reward_fn(m)).float()
+        bounds = [(int(p[0]), int(p[-1]) + 1) for p in self._shards(torch.arange(n), 1)]
+        done = run_parts(lambda rows: self._collect_rows(policy, out, noise, draws, *rows),
+                         bounds)
+        # The episodes' returns in the order they ended (step, env), as one shard lists them.
+        self.finished_returns.extend(r for _, _, r in sorted(e for f, _ in done for e in f))
+        if self.state is not None:
+            self.state = tuple(torch.cat(parts) for parts in zip(*(s for _, s in done)))
+        if c.update_normalisation:
+            self.model.update_normalisation({k: v[1:].flatten(0, 1) for k, v in out.obs.items()})
+        self.env_steps += steps * n
+        return out
+
+    @torch.no_grad()            # (grad mode is per thread: the worker's own)
+    def _collect_rows(self, policy: Callable, out: Rollout, noise: torch.Tensor,
+                      draws: np.ndarray, lo: int, hi: int) -> tuple[list, tuple | None]:
+        """`collect` for envs lo..hi-1 (one shard): writes their columns of `out` and returns
+        ((step, env, return) of each episode that ended, the recurrent state after the
+        rollout)."""
+        c, rows = self.config, slice(lo, hi)
+        sim = self.sim if hi - lo == self.sim.num_envs else self.sim.shard(lo, hi)
+        state = None if self.state is None else tuple(s[rows] for s in self.state)
+        returns = self.episode_return[rows]                   # a view: updated in place
+        resets = np.zeros(hi - lo, np.int64)                  # per env: draws used so far
+        final = torch.zeros(c.rollout_steps, hi - lo)  # V(final observation) where cut, else 0
+        finished = []
+        obs = obs_to_torch(sim.obs)
+        for t in range(c.rollout_steps):
+            if state is not None:
+                for buf, s in zip(out.states, state):
+                    buf[t, rows] = s
+            mean, log_std, value, next_state = policy(obs, state)
+            action = mean + log_std.exp() * noise[t, rows]
+            for key, v in obs.items():
+                out.obs[key][t, rows] = v
+            out.actions[t, rows], out.values[t, rows] = action, value
+            out.log_probs[t, rows] = gaussian_log_prob(mean, log_std, action)
+            _, m, terminated, truncated = sim.step(to_physical(action).double().numpy())
+            reward = self.reward_fn(m)
             end = terminated | truncated
-            final = torch.zeros(n)
             if truncated.any():
                 # Bootstrap a time-limit cut with the value of the observation it cut at.
-                rows = np.nonzero(truncated)[0]
-                final_obs = {k: v[rows] for k, v in obs_to_torch(self.sim.obs).items()}
-                final_state = None if next_state is None else tuple(s[rows] for s in next_state)
-                final[rows] = policy(final_obs, final_state)[2]
-            rew_buf.append(reward)
-            end_buf.append(torch.from_numpy(end).float())
-            final_values.append(final)
-            self.episode_return += reward.numpy()
+                cut = np.nonzero(truncated)[0]
+                final_obs = {k: v[cut] for k, v in obs_to_torch(sim.obs).items()}
+                final_state = None if next_state is None else tuple(s[cut] for s in next_state)
+                final[t, cut] = policy(final_obs, final_state)[2]
+            out.rewards[t, rows] = torch.from_numpy(reward)
+            out.ends[t, rows] = torch.from_numpy(end)
+            returns += reward
             if end.any():
-                done = np.nonzero(end)[0]
-                self.finished_returns.extend(self.episode_return[done].tolist())
-                self.episode_return[done] = 0.0
-                self.reset_envs(done)
+                ended = np.nonzero(end)[0]
+                finished.extend((t, lo + e, r) for e, r in zip(ended.tolist(),
+                                                               returns[ended].tolist()))
+                returns[ended] = 0.0
+                self.reset_envs(ended, draws[lo + ended, resets[ended]], sim)
+                resets[ended] += 1
                 next_state = self._reset_state(next_state, torch.from_numpy(end))
-            obs, self.state = obs_to_torch(self.sim.obs), next_state
-        last_value = policy(obs, self.state)[2]
+            obs, state = obs_to_torch(sim.obs), next_state
+        last_value = policy(obs, state)[2]
         # V(s_{t+1}) of the same episode: the next step's value where the episode goes on, the
         # truncation bootstrap where it was cut, 0 where it terminated.
-        ends = torch.stack(end_buf)
-        following = torch.stack(val_buf[1:] + [last_value])
-        next_val_buf = list(following * (1 - ends) + torch.stack(final_values))
-        self.env_steps += c.rollout_steps * n
-        return obs_buf, act_buf, logp_buf, val_buf, rew_buf, next_val_buf, end_buf, state_buf
+        following = torch.cat([out.values[1:, rows], last_value[None]])
+        out.next_values[:, rows] = following * (1 - out.ends[:, rows]) + final
+        return finished, state
 
     def _reset_state(self, state, end):
         if state is None:
@@ -368,27 +427,26 @@ class PPOTrainer:
         c = self.config
         for group in self.optimiser.param_groups:
             group['lr'] = self.learning_rate()
-        obs_buf, act_buf, logp_buf, val_buf, rew_buf, next_val_buf, end_buf, state_buf = rollout
-        values = torch.stack(val_buf)
-        adv, returns = gae(torch.stack(rew_buf), values, torch.stack(next_val_buf),
-                           torch.stack(end_buf), c.gamma, c.gae_lambda)
+        values = rollout.values
+        adv, returns = gae(rollout.rewards, values, rollout.next_values, rollout.ends, c.gamma,
+                           c.gae_lambda)
         steps, n = values.shape
-        recurrent = state_buf[0] is not None
+        recurrent = rollout.states is not None
         flat = lambda x: x.reshape(steps * n, *x.shape[2:])  # noqa: E731
-        obs = {k: flat(torch.stack([o[k] for o in obs_buf])) for k in obs_buf[0]}
-        actions, old_logp = flat(torch.stack(act_buf)), flat(torch.stack(logp_buf))
+        obs = {k: flat(v) for k, v in rollout.obs.items()}
+        actions, old_logp = flat(rollout.actions), flat(rollout.log_probs)
         old_values, adv, returns = flat(values), flat(adv), flat(returns)
         if recurrent:
             # Each step's stored (detached) state: where a sequence starts (or, with
             # bptt_steps 1, every step) back-propagation through time starts from it.
-            states = tuple(flat(torch.stack([s[i] for s in state_buf])) for i in range(2))
+            states = tuple(flat(s) for s in rollout.states)
         # Minibatches draw units: single rows, or with sequence BPTT whole sequences of L steps
         # of one env (flat row t * n + env for t = k L .. k L + L - 1).
         seq = c.bptt_steps if recurrent else 1
         if seq > 1:
             sequences = (torch.arange(steps).reshape(steps // seq, 1, seq) * n
                          + torch.arange(n).reshape(1, n, 1)).reshape(-1, seq)
-            ended = flat(torch.stack(end_buf)).bool()
+            ended = flat(rollout.ends).bool()
         stats = {'approx_kl': [], 'clipfrac': [], 'policy_loss': [], 'value_loss': [],
                  'entropy': []}
         regularise = c.bc_coef > 0
@@ -474,7 +532,7 @@ class PPOTrainer:
         var = returns.var()
         out = {k: float(np.mean(v)) for k, v in stats.items()}
         out['explained_variance'] = float(1 - (returns - old_values).var() / var) if var > 0 else 0.0
-        out['mean_reward'] = float(torch.stack(rew_buf).mean())
+        out['mean_reward'] = float(rollout.rewards.mean())
         if c.anneal_iterations > 0:
             out['lr'] = self.optimiser.param_groups[0]['lr']
         return out
