@@ -13,10 +13,11 @@ from opted_sim.rewards import DenseRouteReward
 from opted_sim.scenes.model import AgentLogs
 from opted_sim.scenes.womd import load_womd_file
 from opted_sim.simulator import SimConfig, Simulator
+from opted_teacher.bc_init import logged_demonstrations
 from opted_teacher.labeller import LabelRequestError
 from opted_teacher.lambda_labeller import Lambda, LogReplayTeacher, TorchTeacher
 from opted_teacher.policy import ACTION_SCALE, TeacherConfig, build_teacher, load_teacher
-from opted_teacher.ppo import PPOConfig, PPOTrainer, gae, obs_to_torch
+from opted_teacher.ppo import PPOConfig, PPOTrainer, gae, obs_to_torch, resolve_device
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / 'data' / 'womd'
@@ -113,6 +114,44 @@ def test_resumed_training_matches_uninterrupted_training(tmp_path):
     for a, b in zip(straight.model.state_dict().values(), resumed.model.state_dict().values()):
         torch.testing.assert_close(a, b)
     np.testing.assert_array_equal(straight.sim.state.ego, resumed.sim.state.ego)
+
+
+def test_devices_are_resolved_or_refused_by_name():
+    assert resolve_device('cpu') == torch.device('cpu')
+    assert resolve_device('auto').type == ('cuda' if torch.cuda.is_available() else 'cpu')
+    with pytest.raises(ValueError, match="device 'gpu0'"):
+        resolve_device('gpu0')
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="device 'cuda': torch sees no CUDA GPU"):
+            resolve_device('cuda')
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason='needs a CUDA GPU')
+@pytest.mark.parametrize('kind', ['attention', 'puffer'])
+def test_ppo_on_cuda_collects_as_on_the_cpu_and_resumes_there(tmp_path, kind):
+    # Same seed and draws: the first rollout on the GPU is the CPU's up to float rounding;
+    # a GPU checkpoint resumes on the CPU.
+    torch.set_num_threads(1)
+    bank = pack_scenes([_accelerating_scene(), scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])
+    config = PPOConfig(num_envs=4, rollout_steps=16, minibatches=2, seed=3, bptt_steps=4,
+                       bc_coef=0.1)
+    demos = logged_demonstrations(Simulator(bank, 2, SimConfig(max_agents=4, max_roads=8)))
+    trainers, rollouts = [], []
+    for device in ('cpu', 'cuda'):              # (each seeds torch's generator, then draws)
+        trainers.append(PPOTrainer(Simulator(bank, 4, SimConfig(max_agents=4, max_roads=8)),
+                                   DenseRouteReward(), config,
+                                   TeacherConfig(kind=kind, width=16, heads=2), device=device))
+        trainers[-1].set_demonstrations(*demos)
+        rollouts.append(trainers[-1].collect())
+    for name in ('actions', 'values', 'rewards', 'next_values'):
+        torch.testing.assert_close(getattr(rollouts[0], name), getattr(rollouts[1], name),
+                                   rtol=1e-3, atol=1e-3, msg=name)
+    stats = trainers[1].update(rollouts[1])
+    assert np.isfinite(stats['value_loss']) and np.isfinite(stats['bc_loss'])
+    trainers[1].train_iteration()
+    trainers[1].save(tmp_path / 'ckpt.pt')
+    trainers[0].restore(tmp_path / 'ckpt.pt')
+    trainers[0].train_iteration()
 
 
 def test_running_norm_tracks_the_statistics_of_every_valid_token_seen():
@@ -613,7 +652,6 @@ def test_behaviour_cloning_warm_start_fits_the_logged_actions():
 
 
 def test_human_regularised_ppo_pulls_the_policy_to_the_logged_actions_and_resumes(tmp_path):
-    from opted_teacher.bc_init import logged_demonstrations
     torch.set_num_threads(1)
     bank = pack_scenes([_accelerating_scene(), scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])
     obs, actions, weights = logged_demonstrations(

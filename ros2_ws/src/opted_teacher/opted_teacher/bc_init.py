@@ -63,9 +63,10 @@ def logged_demonstrations(sim: Simulator, stride: int = 1, min_speed: float = 1.
 def fit_minibatches(model: torch.nn.Module, obs: dict, targets: torch.Tensor, loss_fn,
                     epochs: int, batch: int = 512, lr: float = 1e-3, seed: int = 0) -> list[float]:
     """Behaviour cloning's loop: the model's input normalisation from `obs`, then Adam over
-    shuffled minibatches; loss_fn(model, obs batch, target batch) -> scalar. Returns the mean
-    loss per epoch."""
+    shuffled minibatches (moved to the model's device); loss_fn(model, obs batch, target batch)
+    -> scalar. Returns the mean loss per epoch."""
     generator = torch.Generator().manual_seed(seed)
+    device = next(model.parameters()).device
     model.update_normalisation(obs)
     optimiser = torch.optim.Adam(model.parameters(), lr=lr)
     losses = []
@@ -74,7 +75,8 @@ def fit_minibatches(model: torch.nn.Module, obs: dict, targets: torch.Tensor, lo
         total = 0.0
         for start in range(0, len(order), batch):
             idx = order[start:start + batch]
-            loss = loss_fn(model, {k: v[idx] for k, v in obs.items()}, targets[idx])
+            loss = loss_fn(model, {k: v[idx].to(device) for k, v in obs.items()},
+                           targets[idx].to(device))
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()

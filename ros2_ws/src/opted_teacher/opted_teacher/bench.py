@@ -17,7 +17,7 @@ from opted_sim.simulator import SimConfig, Simulator
 from opted_sim.timing import median_ms
 from opted_teacher.lambda_labeller import Lambda, TorchTeacher, teacher_sim_config
 from opted_teacher.policy import TeacherConfig, build_teacher, load_teacher
-from opted_teacher.ppo import PPOConfig, PPOTrainer, keep_freed_memory
+from opted_teacher.ppo import PPOConfig, PPOTrainer, keep_freed_memory, resolve_device
 
 SHIPPED_TEACHER = repo_root() / 'checkpoints' / 'teacher-attention' / 'teacher.pt'
 BASELINE_TEACHERS = (repo_root() / 'checkpoints' / 'teacher-lstm-sparse' / 'teacher.pt',
@@ -59,14 +59,21 @@ def ppo(argv=None) -> int:
     p.add_argument('--epochs', type=int, default=PPOConfig.epochs,
                    help="optimisation epochs per rollout (default: train-teacher's)")
     p.add_argument('--minibatches', type=int, default=PPOConfig.minibatches)
+    p.add_argument('--device', default='cpu',
+                   help="where the network trains: 'cpu', 'cuda[:N]' or 'auto' (train-teacher's "
+                        "default: CUDA where torch sees a GPU)")
     args = p.parse_args(argv)
+    try:
+        device = resolve_device(args.device)
+    except ValueError as exc:
+        p.error(f'--device: {exc}')
     keep_freed_memory()
     sim = _simulator(args, args.num_envs)
     trainer = PPOTrainer(sim, DenseRouteReward(), PPOConfig(num_envs=args.num_envs,
                                                             bptt_steps=args.bptt_steps,
                                                             epochs=args.epochs,
                                                             minibatches=args.minibatches),
-                         TeacherConfig(kind=args.kind, width=args.width))
+                         TeacherConfig(kind=args.kind, width=args.width), device=device)
     trainer.train_iteration()                                  # compile and warm up
     start, steps = time.perf_counter(), trainer.env_steps
     for _ in range(args.iterations):
@@ -74,7 +81,7 @@ def ppo(argv=None) -> int:
     rate = (trainer.env_steps - steps) / (time.perf_counter() - start)
     print(f'PPO ({args.kind} teacher, width {args.width}, {sim.config.max_agents} agents / '
           f'{sim.config.max_roads} roads, {args.num_envs} envs, {args.epochs} epoch(s) of '
-          f'{args.minibatches} minibatches, {args.threads} threads'
+          f'{args.minibatches} minibatches, {args.threads} threads, {device}'
           + (f', BPTT {args.bptt_steps} steps' if args.kind == 'puffer' else '') + '): '
           f'{rate:,.0f} env steps/s end to end')
     print(json.dumps({'ppo_env_steps_per_s': round(rate)}))

@@ -277,7 +277,7 @@ class PufferBaseline(nn.Module):
     update_normalisation = AttentionTeacher.update_normalisation
 
     def initial_state(self, batch: int):
-        z = torch.zeros(batch, self.config.hidden)
+        z = torch.zeros(batch, self.config.hidden, device=self.log_std.device)
         return (z, z.clone())
 
     def forward(self, obs, state):

@@ -124,6 +124,22 @@ def keep_freed_memory():
     mallopt(m_trim_threshold, 1 << 30)
 
 
+def resolve_device(name: str) -> torch.device:
+    """'auto': CUDA where torch sees a GPU, else the CPU; otherwise the named torch device
+    (ValueError naming it where it is malformed or torch sees no GPU for it)."""
+    if name == 'auto':
+        return torch.device('cuda' if torch.cuda.is_available() else 'cpu')
+    try:
+        device = torch.device(name)
+    except RuntimeError as exc:
+        raise ValueError(f"device '{name}': not a torch device ({exc})") from exc
+    if device.type == 'cuda' and not torch.cuda.is_available():
+        raise ValueError(f"device '{name}': torch sees no CUDA GPU here")
+    if device.type not in ('cpu', 'cuda'):
+        raise ValueError(f"device '{name}': only 'cpu' and 'cuda' are supported")
+    return device
+
+
 def obs_to_torch(obs) -> dict:
     return {'ego': torch.from_numpy(obs.ego), 'agents': torch.from_numpy(obs.agents),
             'agent_mask': torch.from_numpy(obs.agent_mask),
@@ -153,7 +169,10 @@ class PPOTrainer:
     """PPO on a Simulator whose envs are reset onto scenes drawn uniformly from its bank.
 
     reward_fn maps Measurements -> (N,) rewards (opted_sim.rewards). Recurrent baselines keep
-    their state per env; it is reset with the episode.
+    their state per env; it is reset with the episode. device: where the network is trained
+    ('cpu', or e.g. 'cuda'; `resolve_device`). The simulator and the rollout's buffers stay on
+    the CPU; on another device the rollout's forward runs the module there, one batch per step,
+    and the update moves the rollout there once.
     """
 
     # Rows per forward and backward pass of the update, not its math; None: `pass_rows`.
@@ -164,7 +183,8 @@ class PPOTrainer:
     fast_rollout = True
 
     def __init__(self, sim: Simulator, reward_fn: Callable, config: PPOConfig = PPOConfig(),
-                 teacher: TeacherConfig = TeacherConfig(), run_dir: str | os.PathLike | None = None):
+                 teacher: TeacherConfig = TeacherConfig(), run_dir: str | os.PathLike | None = None,
+                 device: str | torch.device = 'cpu'):
         if sim.num_envs != config.num_envs:
             raise ValueError(f'simulator has {sim.num_envs} envs, PPOConfig.num_envs is '
                              f'{config.num_envs}')
@@ -174,7 +194,8 @@ class PPOTrainer:
         self.sim, self.reward_fn, self.config = sim, reward_fn, config
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
-        self.model = build_teacher(teacher)
+        self.device = torch.device(device)
+        self.model = build_teacher(teacher).to(self.device)
         self.optimiser = torch.optim.Adam(self.model.parameters(), lr=config.lr, eps=1e-5)
         self.iteration = 0
         self.env_steps = 0
@@ -195,13 +216,15 @@ class PPOTrainer:
                 weights.shape != actions.shape:
             raise ValueError('PPOTrainer.set_demonstrations: obs, actions and weights must be '
                              'non-empty and of one length')
-        self.demonstrations = obs, actions, weights
+        to = lambda t: t.to(self.device)                                        # noqa: E731
+        self.demonstrations = {k: to(v) for k, v in obs.items()}, to(actions), to(weights)
 
     def _bc_backward(self, coef: float) -> float:
         """The human-regularisation term on `bc_batch` logged states drawn with the run's rng:
         accumulates the gradient of coef x the term (none for 0) and returns the term."""
         obs, actions, weights = self.demonstrations
-        rows = torch.from_numpy(self.rng.integers(0, len(actions), self.config.bc_batch))
+        rows = torch.from_numpy(self.rng.integers(0, len(actions), self.config.bc_batch)).to(
+            self.device)
         total = weights[rows].sum().clamp_min(1.0)
 
         def terms(part):
@@ -215,9 +238,9 @@ class PPOTrainer:
     def _shards(self, units: torch.Tensor, rows_per_unit: int) -> list[torch.Tensor]:
         """Parts of `units` for the worker threads: one per torch thread of the calling thread
         (`workers.py`), each of at least `min_shard_rows` rows; one part on a thread with one
-        torch thread."""
+        torch thread, and on a device other than the CPU."""
         parts = min(torch.get_num_threads(), len(units) * rows_per_unit // self.min_shard_rows)
-        if parts <= 1 or in_worker():
+        if parts <= 1 or in_worker() or self.device.type != 'cpu':
             return [units]
         return list(torch.tensor_split(units, parts))
 
@@ -295,10 +318,16 @@ class PPOTrainer:
         """The rollout's forward, (obs, state) -> (mean, log_std, value, state). For the
         attention teacher on the CPU (and `fast_rollout`): `AttentionInference`, built once per
         rollout with the input statistics of that moment (`collect`); the module's forward up to
-        float32 rounding at about two thirds of its cost. Else the module."""
+        float32 rounding at about two thirds of its cost. Else the module: on another device
+        with the observation moved there and the outputs back (the recurrent state stays)."""
         model = self.model
-        if not (self.fast_rollout and type(model) is AttentionTeacher
-                and next(model.parameters()).device.type == 'cpu'):
+        if self.device.type != 'cpu':
+            def on_device(obs, state):
+                mean, log_std, value, state = model(
+                    {k: v.to(self.device, non_blocking=True) for k, v in obs.items()}, state)
+                return mean.cpu(), log_std.cpu(), value.cpu(), state
+            return on_device
+        if not (self.fast_rollout and type(model) is AttentionTeacher):
             return model
         fast = AttentionInference(model)
 
@@ -398,7 +427,7 @@ class PPOTrainer:
         if state is None:
             return None
         fresh = self.model.initial_state(len(end))
-        keep = (~end).float()[:, None]
+        keep = (~end).float()[:, None].to(fresh[0].device)
         return tuple(s * keep + f * (1 - keep) for s, f in zip(state, fresh))
 
     # ------------------------------------------------------------------------------ update
@@ -409,12 +438,12 @@ class PPOTrainer:
         of 512 rows stay below 32 MiB, reused from the heap (`keep_freed_memory`): 512. The CPU
         update of the attention teacher runs its fused token kernels (`_shards`, `policy`), which
         keep no token activations, and a whole minibatch per pass is faster there (update
-        0.35-0.37 against 0.38-0.42 s for 1,024 rows): 2,048."""
+        0.35-0.37 against 0.38-0.42 s for 1,024 rows): 2,048. Off the CPU: a whole minibatch."""
         if self.chunk is not None:
             return self.chunk
-        fused = isinstance(self.model, AttentionTeacher) and \
-            next(self.model.parameters()).device.type == 'cpu'
-        return 2048 if fused else 512
+        if self.device.type != 'cpu':
+            return 1 << 30                      # (a whole minibatch)
+        return 2048 if isinstance(self.model, AttentionTeacher) else 512
 
     def learning_rate(self) -> float:
         """The learning rate of the next update (`PPOConfig.anneal_iterations`)."""
@@ -432,7 +461,7 @@ class PPOTrainer:
                            c.gae_lambda)
         steps, n = values.shape
         recurrent = rollout.states is not None
-        flat = lambda x: x.reshape(steps * n, *x.shape[2:])  # noqa: E731
+        flat = lambda x: x.reshape(steps * n, *x.shape[2:]).to(self.device)  # noqa: E731
         obs = {k: flat(v) for k, v in rollout.obs.items()}
         actions, old_logp = flat(rollout.actions), flat(rollout.log_probs)
         old_values, adv, returns = flat(values), flat(adv), flat(returns)
@@ -470,7 +499,8 @@ class PPOTrainer:
                 # The minibatch's losses are means over its rows: their gradient is accumulated
                 # over chunks of rows (the same sums up to float rounding; see `pass_rows`), each
                 # chunk's rows in shards on the worker threads (`_shards`).
-                sums = torch.zeros(4)     # policy loss, value loss, approx-KL, clipped ratios
+                # policy loss, value loss, approx-KL, clipped ratios
+                sums = torch.zeros(4, device=self.device)
 
                 def terms(units):
                     """The chunk part's share of the minibatch losses (its sum over rows / mb),
@@ -483,7 +513,7 @@ class PPOTrainer:
                     else:
                         grid = sequences[units]                                  # (k, L) rows
                         rows = grid.reshape(-1)
-                        resets = torch.zeros(grid.shape, dtype=torch.bool)
+                        resets = torch.zeros(grid.shape, dtype=torch.bool, device=self.device)
                         resets[:, 1:] = ended[grid[:, :-1]]
                         mean, log_std, value, _ = self.model.unroll(
                             {k: v[grid] for k, v in obs.items()},
@@ -576,7 +606,8 @@ class PPOTrainer:
             getattr(self.sim.state, name)[...] = value.numpy()
         self.sim.refresh()
         self.episode_return = payload['episode_return'].numpy().copy()
-        self.state = tuple(payload['recurrent_state']) if payload['recurrent_state'] else None
+        self.state = tuple(s.to(self.device) for s in payload['recurrent_state']) \
+            if payload['recurrent_state'] else None
         self.finished_returns = payload['finished_returns'].tolist()
 
 

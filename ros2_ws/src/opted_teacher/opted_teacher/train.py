@@ -23,8 +23,8 @@ from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig, Simulator
 from opted_teacher.lambda_labeller import recorded_sim_config
 from opted_teacher.policy import TeacherConfig, load_teacher, save_teacher
-from opted_teacher.ppo import (PPOConfig, PPOTrainer, keep_freed_memory, truncate_log,
-                               write_log_row)
+from opted_teacher.ppo import (PPOConfig, PPOTrainer, keep_freed_memory, resolve_device,
+                               truncate_log, write_log_row)
 
 SETTINGS = ('scenes', 'kind', 'reward', 'num_envs', 'rollout_steps', 'max_agents', 'max_roads',
             'width', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed', 'init_from',
@@ -104,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
                         'Lambda and evaluate use it')
     p.add_argument('--checkpoint-every', type=int, default=10, help='iterations')
     p.add_argument('--threads', type=int, default=2, help='torch threads')
+    p.add_argument('--device', default='auto',
+                   help="where the network trains: 'auto' (CUDA where torch sees a GPU, else "
+                        "the CPU), 'cpu' or 'cuda[:N]'; the simulator runs on the CPU")
     return p
 
 
@@ -137,6 +140,11 @@ def main(argv=None) -> int:
     if not pin_settings(run, settings, 'train-teacher', IMPLIED):
         return 2
 
+    try:
+        device = resolve_device(args.device)
+    except ValueError as exc:
+        print(f'train-teacher: --device: {exc}', file=sys.stderr)
+        return 2
     sim_config = SimConfig(max_agents=args.max_agents, max_roads=args.max_roads,
                            goal_beyond_end_m=args.goal_beyond_end_m,
                            long_scene_s=args.long_scene_s,
@@ -156,7 +164,7 @@ def main(argv=None) -> int:
         perturb_fraction=args.perturb_fraction, perturb_lateral_m=args.perturb_lateral_m,
         perturb_yaw_rad=args.perturb_yaw_rad,
         anneal_iterations=args.iterations if args.anneal_lr else 0),
-        TeacherConfig(kind=args.kind, width=args.width))
+        TeacherConfig(kind=args.kind, width=args.width), device=device)
     if args.bc_coef:
         from opted_teacher.bc_init import logged_demonstrations
         demo_bank = pack_scenes(load_scene_set(args.bc_scenes), sim_config.bank_config())
