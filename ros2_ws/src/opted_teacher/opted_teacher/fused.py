@@ -23,6 +23,8 @@ summed per state in float32 and over states in float64.
 """
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 import torch
@@ -81,18 +83,37 @@ def _gelu_and_grad(v):
     return out, slope
 
 
+# 2^f = e^(f ln 2) on |f| <= 1/2: its Taylor polynomial to degree 7 (relative error < 6e-9).
+_E0, _E1, _E2, _E3, _E4, _E5, _E6, _E7 = (np.float32(math.log(2.0) ** k / math.factorial(k))
+                                          for k in range(8))
+_LOG2E = np.float32(1.0 / math.log(2.0))
+
+
 @numba.njit(cache=True, nogil=True, inline='always', fastmath=_FAST, error_model='numpy')
-def _softmax_with_null(s, count, null):
+def _softmax_with_null(s, count, null, bits):
     """One head's softmax over the null token's score `null` and the tokens' scores s[:count]:
     s[:count] becomes exp(s - max); returns (the null token's weight, 1 / the sum), so token k's
-    weight is s[k] times the second."""
+    weight is s[k] times the second. The exponentials as 2^n 2^f, n = round(t), t = (s - max)
+    log2 e, with 2^f a polynomial and 2^n the float32 whose exponent bits are n + 127 (written to
+    `bits`, (count,) int32 scratch): libm's exp, called once per token and head, does not
+    vectorise. Against a float64 softmax the weights are within 7.4e-6 relative (libm's float32
+    exp: 4.0e-6; 2,000 random heads of up to 64 scores up to +-150, ad hoc); t stops at -126,
+    where a weight is below 1e-38."""
     top = null
     for k in range(count):
         top = max(top, s[k])
+    for k in range(count):
+        t = max((s[k] - top) * _LOG2E, np.float32(-126.0))
+        n = np.floor(t + np.float32(0.5))
+        f = t - n
+        s[k] = ((((((_E7 * f + _E6) * f + _E5) * f + _E4) * f + _E3) * f + _E2) * f + _E1) * f \
+            + _E0
+        bits[k] = (np.int32(n) + np.int32(127)) << 23
+    two_n = bits[:count].view(np.float32)
     e_null = np.exp(null - top)
     total = e_null
     for k in range(count):
-        s[k] = np.exp(s[k] - top)
+        s[k] *= two_n[k]
         total += s[k]
     inv = np.float32(1.0) / total
     return e_null * inv, inv
@@ -181,6 +202,7 @@ def _forward(x, types, mask, first, b1, gain, bias, eps, categories, g, c_real, 
     u = np.empty((n, w), np.float32)
     z_hat = np.empty(w, np.float32)
     s = np.empty((heads, n), np.float32)
+    bits = np.empty(n, np.int32)
     none = np.empty(0, np.float32)
     idx = np.empty(n, np.int64)
     for i in range(x.shape[0]):
@@ -198,7 +220,7 @@ def _forward(x, types, mask, first, b1, gain, bias, eps, categories, g, c_real, 
             idx[count] = j
             count += 1
         for h in range(heads):
-            p[i, h, 0], inv = _softmax_with_null(s[h], count, c_null[i, h])
+            p[i, h, 0], inv = _softmax_with_null(s[h], count, c_null[i, h], bits)
             for c in range(w):
                 pooled[i, h, c] = 0.0
             for k in range(count):

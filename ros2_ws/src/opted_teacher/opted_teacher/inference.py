@@ -51,6 +51,7 @@ def _attend(x, types, mask, root, first, bias, eps, categories, g, pooled, p_nul
     r_dim, w, heads = root.shape[1], first.shape[1], g.shape[1]
     u = np.empty((n, w), np.float32)
     s = np.empty((heads, n), np.float32)
+    bits = np.empty(n, np.int32)
     r = np.empty(r_dim, np.float32)
     acc = np.empty(w, np.float32)
     y = np.empty(w, np.float32)
@@ -85,7 +86,7 @@ def _attend(x, types, mask, root, first, bias, eps, categories, g, pooled, p_nul
                 s[h, count] = score
             count += 1
         for h in range(heads):
-            p_null[i, h], inv = _softmax_with_null(s[h], count, g[i, h, w + 1])
+            p_null[i, h], inv = _softmax_with_null(s[h], count, g[i, h, w + 1], bits)
             for c in range(w):
                 acc[c] = 0.0
             for k in range(count):
