@@ -120,43 +120,26 @@ def _softmax_with_null(s, count, null, bits):
 
 
 @numba.njit(cache=True, nogil=True, inline='always', fastmath=_FAST, error_model='numpy')
-def _token(x, row, first, b1, gain, bias, eps, z_hat, u, slope):
-    """One token's features: x (f,) normalised inputs, `row` the one-hot's row of first (f + C, w)
-    or -1. Writes z_hat (the normalised z), u = GELU(y) and, if slope has w entries, GELU'(y);
-    returns 1 / sqrt(var z + eps). Each step is a loop in a function of its own, which LLVM
-    vectorises; inlined into the kernels' token loops the GELU loop cost ~4x its own time (256
-    states of 64 roads, best of 30: forward 2.8 against 3.2 ms, backward 4.5 against 4.7)."""
-    _linear(x, row, first, b1, z_hat)
-    inv_std = _normalise(z_hat, eps)
-    for c in range(z_hat.shape[0]):
-        u[c] = gain[c] * z_hat[c] + bias[c]
-    if slope.shape[0] == z_hat.shape[0]:
-        _gelu_and_grad_of(u, slope)
-    else:
-        _gelu_of(u)
-    return inv_std
-
-
-@numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model='numpy')
-def _linear(x, row, first, b1, z):
-    """z = b1 + first[row] (row >= 0) + x first[:f] (w,)."""
-    for c in range(z.shape[0]):
+def _token(x, i, j, row, first, b1, gain, bias, eps, z, z_hat, u, slope, k, with_slope):
+    """Token j of state i: its features from x[i, j] (f,) normalised inputs, `row` the one-hot's
+    row of first (f + C, w) or -1. Writes z_hat[k] (the normalised z), u[k] = GELU(y) and, with
+    `with_slope`, slope[k] = GELU'(y); returns 1 / sqrt(var z + eps); z: (w,) scratch. Inlined
+    and indexed (no views of x, z_hat, u or slope): as separate functions over row views each
+    token paid numba's reference counting on every array it passed, about as much as its
+    arithmetic (the backward kernel over 512 states of 64 roads, ad hoc: 13.7-14.5 against
+    11.5-11.8 ms, the same gradients to the bit)."""
+    w = z.shape[0]
+    for c in range(w):
         z[c] = b1[c]
     if row >= 0:
-        for c in range(z.shape[0]):
+        for c in range(w):
             z[c] += first[row, c]
-    for a in range(x.shape[0]):
-        xa = x[a]
+    for a in range(x.shape[2]):
+        xa = x[i, j, a]
         if xa == 0.0:
             continue
-        for c in range(z.shape[0]):
+        for c in range(w):
             z[c] += xa * first[a, c]
-
-
-@numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model='numpy')
-def _normalise(z, eps):
-    """z -> (z - mean z) / sqrt(var z + eps) in place; returns 1 / sqrt(var z + eps)."""
-    w = z.shape[0]
     inv_w = np.float32(1.0) / np.float32(w)      # (an int divisor would promote to float64)
     mean = np.float32(0.0)
     for c in range(w):
@@ -164,26 +147,20 @@ def _normalise(z, eps):
     mean *= inv_w
     var = np.float32(0.0)
     for c in range(w):
-        z[c] -= mean
-        var += z[c] * z[c]
+        d = z[c] - mean
+        var += d * d
     inv_std = np.float32(1.0) / np.sqrt(var * inv_w + eps)
-    for c in range(w):
-        z[c] *= inv_std
+    if with_slope:
+        for c in range(w):
+            zh = (z[c] - mean) * inv_std
+            z_hat[k, c] = zh
+            u[k, c], slope[k, c] = _gelu_and_grad(gain[c] * zh + bias[c])
+    else:
+        for c in range(w):
+            zh = (z[c] - mean) * inv_std
+            z_hat[k, c] = zh
+            u[k, c] = _gelu(gain[c] * zh + bias[c])
     return inv_std
-
-
-@numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model='numpy')
-def _gelu_of(u):
-    """u -> `_gelu`(u) in place."""
-    for c in range(u.shape[0]):
-        u[c] = _gelu(u[c])
-
-
-@numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model='numpy')
-def _gelu_and_grad_of(u, slope):
-    """u -> `_gelu`(u) in place, slope = its derivative there."""
-    for c in range(u.shape[0]):
-        u[c], slope[c] = _gelu_and_grad(u[c])
 
 
 @numba.njit(cache=True, nogil=True, inline='always')
@@ -200,18 +177,19 @@ def _forward(x, types, mask, first, b1, gain, bias, eps, categories, g, c_real, 
     n, f = x.shape[1], x.shape[2]
     w, heads = first.shape[1], g.shape[1]
     u = np.empty((n, w), np.float32)
-    z_hat = np.empty(w, np.float32)
+    z_hat = np.empty((n, w), np.float32)            # (not needed after the token)
+    z = np.empty(w, np.float32)
+    acc = np.empty(w, np.float32)
     s = np.empty((heads, n), np.float32)
     bits = np.empty(n, np.int32)
-    none = np.empty(0, np.float32)
     idx = np.empty(n, np.int64)
     for i in range(x.shape[0]):
         count = 0
         for j in range(n):
             if not mask[i, j]:
                 continue
-            _token(x[i, j], _row(types, i, j, f, categories), first, b1, gain, bias, eps, z_hat,
-                   u[count], none)
+            _token(x, i, j, _row(types, i, j, f, categories), first, b1, gain, bias, eps, z,
+                   z_hat, u, u, count, False)
             for h in range(heads):
                 score = c_real[i, h]
                 for c in range(w):
@@ -222,12 +200,14 @@ def _forward(x, types, mask, first, b1, gain, bias, eps, categories, g, c_real, 
         for h in range(heads):
             p[i, h, 0], inv = _softmax_with_null(s[h], count, c_null[i, h], bits)
             for c in range(w):
-                pooled[i, h, c] = 0.0
+                acc[c] = 0.0
             for k in range(count):
                 pk = s[h, k] * inv
                 p[i, h, 1 + idx[k]] = pk
                 for c in range(w):
-                    pooled[i, h, c] += pk * u[k, c]
+                    acc[c] += pk * u[k, c]
+            for c in range(w):
+                pooled[i, h, c] = acc[c]
 
 
 @numba.njit(cache=True, nogil=True, fastmath=_FAST, error_model='numpy')
@@ -246,6 +226,7 @@ def _backward(x, types, mask, first, b1, gain, bias, eps, categories, g, p, d_po
     d_s = np.empty((heads, n), np.float32)
     d_u = np.empty(w, np.float32)
     d_z = np.empty(w, np.float32)
+    z = np.empty(w, np.float32)
     acc_first = np.empty(d_first.shape, np.float32)
     acc_b1 = np.empty(w, np.float32)
     acc_gain = np.empty(w, np.float32)
@@ -255,8 +236,8 @@ def _backward(x, types, mask, first, b1, gain, bias, eps, categories, g, p, d_po
         count = 0
         for j in range(n):
             if mask[i, j]:
-                inv_std[count] = _token(x[i, j], _row(types, i, j, f, categories), first, b1, gain,
-                                        bias, eps, z_hat[count], u[count], slope[count])
+                inv_std[count] = _token(x, i, j, _row(types, i, j, f, categories), first, b1,
+                                        gain, bias, eps, z, z_hat, u, slope, count, True)
                 idx[count] = j
                 count += 1
         # Softmax backward: d s_hk = p_hk (d p_hk - sum_m p_hm d p_hm), d p_hk = <d pooled_h, u_k>.
