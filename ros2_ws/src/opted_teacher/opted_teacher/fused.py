@@ -227,6 +227,7 @@ def _backward(x, types, mask, first, b1, gain, bias, eps, categories, g, p, d_po
     d_u = np.empty(w, np.float32)
     d_z = np.empty(w, np.float32)
     z = np.empty(w, np.float32)
+    acc_g = np.empty(w, np.float32)
     acc_first = np.empty(d_first.shape, np.float32)
     acc_b1 = np.empty(w, np.float32)
     acc_gain = np.empty(w, np.float32)
@@ -253,13 +254,15 @@ def _backward(x, types, mask, first, b1, gain, bias, eps, categories, g, p, d_po
             d_c_null[i, h] = p0 * (d_null[i, h] - total)
             real = np.float32(0.0)
             for c in range(w):
-                d_g[i, h, c] = 0.0
+                acc_g[c] = 0.0
             for k in range(count):
                 ds = p[i, h, 1 + idx[k]] * (d_s[h, k] - total)
                 d_s[h, k] = ds
                 real += ds
                 for c in range(w):
-                    d_g[i, h, c] += ds * u[k, c]
+                    acc_g[c] += ds * u[k, c]
+            for c in range(w):
+                d_g[i, h, c] = acc_g[c]
             d_c_real[i, h] = real
         acc_first[:] = 0.0
         acc_b1[:] = 0.0
