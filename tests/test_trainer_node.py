@@ -395,6 +395,24 @@ def test_main_job_fine_tunes_through_the_graph_and_its_bag_replays_the_scores(tm
         for metric in ('scene_score', 'progress', 'collision_at_fault_rate', 'offroad_rate'):
             assert replayed['phases'][phase]['metrics'][metric] == pytest.approx(
                 graph[key][metric], abs=1e-9), (phase, metric)
+    # The same command again (how an interrupted run resumes): nothing is trained twice, the
+    # session's bag goes into bag-2/ and the first bag stays as it was.
+    bag_files = {p.name: p.stat().st_size for p in (out / 'bag').iterdir()}
+    log_rows = (out / 'log.csv').read_text()
+    with torch_threads(1):
+        assert main(['--scenes', 'womd:train:2', '--heldout', 'womd:test:1', '--epochs', '1',
+                     '--scenes-per-iteration', '1', '--graph-eval', 'womd:train:2',
+                     '--out', str(out)]) == 0
+    assert (out / 'bag-2').is_dir()
+    assert {p.name: p.stat().st_size for p in (out / 'bag').iterdir()} == bag_files
+    assert (out / 'log.csv').read_text() == log_rows           # no episode driven again
+    rescored = metrics.read_json(out / 'scores.json')
+    for spec, methods in scored.items():
+        for name, result in methods.items():
+            assert rescored[spec][name]['scene_score'] == pytest.approx(
+                result['scene_score'], abs=1e-9), (spec, name)
+    again = (out / 'summary.md').read_text()
+    assert 'Training episodes: 2' in again and '`bag/`, `bag-2/`' in again
 
 
 def test_the_last_episode_of_a_run_ends_its_iteration(checkpoint, tmp_path, monkeypatch):

@@ -346,8 +346,9 @@ def _np(t: torch.Tensor) -> np.ndarray:
 
 
 class TokenPool(torch.autograd.Function):
-    """(x (B, n, f) normalised inputs, types (B, n) road types or None, mask (B, n) bool, the
-    token MLP's first Linear (W1 (w, f + categories), b1), its LayerNorm (gain, bias, eps), the
+    """(x (B, n, f) inputs, types (B, n) road types or None, mask (B, n) bool, the token MLP's
+    first Linear (W1 (w, f + categories), b1; `policy.CrossAttention.fused` folds the inputs'
+    normalisation into them), its LayerNorm (gain, bias, eps), the
     attention's g (B, h, w), c_real and c_null (B, h)) -> (pooled (B, h, w), p_null (B, h)): the
     module docstring's token path, float32 on the CPU. No gradient for x, types or mask."""
 

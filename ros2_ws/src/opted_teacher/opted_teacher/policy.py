@@ -109,14 +109,21 @@ class CrossAttention(nn.Module):
         pooled, p_null = _PooledAttention.apply(hidden, *self._scores(query, last), mask)
         return self._mix(pooled, p_null, last)
 
-    def fused(self, query, x, types, mask, encoder: nn.Sequential):
+    def fused(self, query, x, norm: RunningNorm, types, mask, encoder: nn.Sequential):
         """folded(query, hidden, mask, encoder[-1]) with hidden = encoder[:-1](x') computed inside
         one numba kernel pair (`fused.TokenPool`, the same function up to float32 rounding). x:
-        the normalised token inputs (B, n, f); types: (B, n) road types whose one-hot completes
-        the inputs of encoder[0], or None."""
-        first, norm, last = encoder[0], encoder[1], encoder[-1]
-        pooled, p_null = TokenPool.apply(x, types, mask, first.weight, first.bias, norm.weight,
-                                         norm.bias, norm.eps, *self._scores(query, last))
+        the raw token inputs (B, n, f), whose normalisation `norm` is folded into encoder[0]
+        here (W1 (x - m) / s = (W1 / s) x - (W1 / s) m: autograd takes the gradient through the
+        fold; the kernels read x as it is, skipping its zeros, the traffic-light flags mostly);
+        types: (B, n) road types whose one-hot completes the inputs of encoder[0], or None."""
+        first, layer_norm, last = encoder[0], encoder[1], encoder[-1]
+        f = x.shape[-1]
+        scaled = first.weight[:, :f] / torch.sqrt(norm.var + 1e-6)
+        w1 = torch.cat([scaled, first.weight[:, f:]], 1)
+        b1 = first.bias - scaled @ norm.mean
+        pooled, p_null = TokenPool.apply(x, types, mask, w1, b1, layer_norm.weight,
+                                         layer_norm.bias, layer_norm.eps,
+                                         *self._scores(query, last))
         return self._mix(pooled, p_null, last)
 
     def _scores(self, query, last: nn.Linear):
@@ -227,9 +234,9 @@ class AttentionTeacher(nn.Module):
             path = 'folded'
         if path == 'fused':
             types = obs['road_type'].long().clamp(0, NUM_ROAD_TYPES - 1)
-            a = self.to_agents.fused(ego, self.agent_norm(obs['agents']), None, agent_mask,
+            a = self.to_agents.fused(ego, obs['agents'], self.agent_norm, None, agent_mask,
                                      self.agent_enc)
-            r = self.to_roads.fused(ego, self.road_norm(obs['roads']), types, road_mask,
+            r = self.to_roads.fused(ego, obs['roads'], self.road_norm, types, road_mask,
                                     self.road_enc)
             return self.trunk(torch.cat([ego, a, r], -1))
         agents = _hidden(self.agent_enc, self.agent_norm(obs['agents']))

@@ -17,7 +17,8 @@ ROS 2 graph on shipped real scenes, scored before and after, with the bag, a tab
    one on both scene sets at once after it.
 3. The run folder (`--out`, default runs/demo/<UTC time>) gets `summary.md` (the table, the
    command, the wall time), `scores.png`, `curve.png`, and the graph's own `student.pt`,
-   `log.csv`, `eval.json`, `args.json` and `bag/`.
+   `log.csv`, `eval.json`, `args.json` and `bag/` (a resumed run, the same command and --out,
+   writes its session's messages into `bag-2/`, `bag-3/`, ...).
 """
 from __future__ import annotations
 
@@ -152,9 +153,27 @@ def summary_markdown(command: str, table: dict[str, dict[str, dict]], rows: list
              for phase, result in phases.items()}), '']
     lines += ['Files: `student.pt` (the fine-tuned student), `log.csv` (one row per episode), '
               '`scores.json`, `curve.png`, `scores.png`'
-              + (', `bag/` (MCAP; `scripts/opted replay` scores its episodes again)'
-                 if (out / 'bag').exists() else '') + '.', '']
+              + (', ' + ', '.join(f'`{b.name}/`' for b in bags(out))
+                 + ' (MCAP, one per session of the run; `scripts/opted replay` scores its '
+                   'episodes again)' if bags(out) else '') + '.', '']
     return '\n'.join(lines)
+
+
+def bags(out: Path) -> list[Path]:
+    """The run's bags in the order they were written: bag/, then bag-2/, bag-3/, ..."""
+    found = [b for b in out.glob('bag*') if b.is_dir() and (
+        b.name == 'bag' or (b.name.startswith('bag-') and b.name[4:].isdigit()))]
+    return sorted(found, key=lambda b: 1 if b.name == 'bag' else int(b.name[4:]))
+
+
+def next_bag(out: Path) -> Path:
+    """Where this session's bag goes: out/bag, or out/bag-K after the run's earlier bags (a
+    resumed run writes a new bag and leaves the earlier ones as they were)."""
+    written = bags(out)
+    if not written:
+        return out / 'bag'
+    last = written[-1].name
+    return out / f'bag-{2 if last == "bag" else int(last[4:]) + 1}'
 
 
 def main(argv=None) -> int:
@@ -182,7 +201,7 @@ def main(argv=None) -> int:
     if args.graph_eval:
         graph_argv += ['--eval-scenes', args.graph_eval]
     if not args.no_bag:
-        graph_argv += ['--bag', str(out / 'bag')]
+        graph_argv += ['--bag', str(next_bag(out))]
     specs = [(title, spec) for title, spec in (('training scenes', args.scenes),
                                                 ('held-out scenes', args.heldout)) if spec]
     with scoring_pool() as pool:
