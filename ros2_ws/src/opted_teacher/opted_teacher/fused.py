@@ -121,7 +121,7 @@ def _softmax_with_null(s, count, null, bits):
 
 @numba.njit(cache=True, nogil=True, inline='always', fastmath=_FAST, error_model='numpy')
 def _token(x, i, j, row, first, b1, gain, bias, eps, z, z_hat, u, slope, k, with_slope):
-    """Token j of state i: its features from x[i, j] (f,) normalised inputs, `row` the one-hot's
+    """Token j of state i: its features from x[i, j] (f,) inputs, `row` the one-hot's
     row of first (f + C, w) or -1. Writes z_hat[k] (the normalised z), u[k] = GELU(y) and, with
     `with_slope`, slope[k] = GELU'(y); returns 1 / sqrt(var z + eps); z: (w,) scratch. Inlined
     and indexed (no views of x, z_hat, u or slope): as separate functions over row views each

@@ -140,10 +140,9 @@ class _AbsorbedTokens:
         """(Re)fold the input normalisation into the first Linear and the LayerNorm's rows (the
         part of the snapshot that depends on it; the attention's part does not)."""
         f, w = self._features, self._w1.shape[0]
-        w1 = self._w1[:, :f] / torch.sqrt(norm.var.double() + 1e-6)
-        b1 = self._b1 - w1 @ norm.mean.double()
-        extra = self._w1[:, f:] + b1[:, None] if self.categories else b1[:, None]
-        a = torch.cat([w1, extra], 1)                                      # (w, inputs)
+        w1, b1 = norm.fold(self._w1, self._b1)
+        extra = w1[:, f:] + b1[:, None] if self.categories else b1[:, None]
+        a = torch.cat([w1[:, :f], extra], 1)                               # (w, inputs)
         a = a - a.mean(0, keepdim=True)
         root = (torch.linalg.qr(a).R / math.sqrt(w)).t().float()
         # Zero columns up to a multiple of 8 (whole vector registers; they add 0 to |R x'|^2).
@@ -175,8 +174,7 @@ def _detached(module: nn.Module) -> list[torch.Tensor]:
 class AttentionInference:
     """Mean actions (normalised), log-std and values of a trained AttentionTeacher, from a
     snapshot of its weights, without autograd. Rebuild it after the weights change; after only
-    the input normalisation changed, `fold_normalisation` (PPO's rollout: its running statistics
-    move at every step, its weights stay for the whole rollout)."""
+    the input normalisation changed, `fold_normalisation` takes the new statistics."""
 
     def __init__(self, model: AttentionTeacher):
         with torch.no_grad():
@@ -186,7 +184,6 @@ class AttentionInference:
                                           AGENT_FEATURES)
             self.roads = _AbsorbedTokens(model.road_norm, model.road_enc, model.to_roads,
                                          ROAD_FEATURES)
-            self._folded = None                      # tensor_versions of the statistics folded
             self.fold_normalisation(model)
             self.trunk = _detached(model.trunk)
             self.mean_head, self.value_head = _detached(model.mean), _detached(model.value)
@@ -194,15 +191,9 @@ class AttentionInference:
 
     @torch.no_grad()
     def fold_normalisation(self, model: AttentionTeacher):
-        """Take the model's current input normalisation (its weights stay the snapshot's); free
-        when the running statistics have not moved since the last fold."""
-        norms = (model.ego_norm, model.agent_norm, model.road_norm)
-        key = tensor_versions(t for norm in norms for t in (norm.mean, norm.var))
-        if key == self._folded:
-            return
-        self._folded = key
+        """Take the model's current input normalisation (its weights stay the snapshot's)."""
         self.ego_mean = model.ego_norm.mean.clone()
-        self.ego_std = torch.sqrt(model.ego_norm.var + 1e-6)
+        self.ego_std = model.ego_norm.std()
         self.agents.fold_normalisation(model.agent_norm)
         self.roads.fold_normalisation(model.road_norm)
 

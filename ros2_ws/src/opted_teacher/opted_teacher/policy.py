@@ -64,8 +64,20 @@ class RunningNorm(nn.Module):
                     / total).float()
         self.count = total.float()
 
+    def std(self, dtype: torch.dtype | None = None) -> torch.Tensor:
+        var = self.var if dtype is None else self.var.to(dtype)
+        return torch.sqrt(var + 1e-6)
+
+    def fold(self, weight: torch.Tensor, bias: torch.Tensor):
+        """(W', b') with W' x + b' = W forward(x) + b, for a Linear whose first f = len(mean)
+        input columns read the normalised features (the others pass unchanged); computed in
+        weight's dtype, differentiable in W and b."""
+        f = self.mean.shape[0]
+        scaled = weight[:, :f] / self.std(weight.dtype)
+        return torch.cat([scaled, weight[:, f:]], 1), bias - scaled @ self.mean.to(weight.dtype)
+
     def forward(self, x):
-        return (x - self.mean) / torch.sqrt(self.var + 1e-6)
+        return (x - self.mean) / self.std()
 
 
 def token_mlp(inputs: int, width: int) -> nn.Sequential:
@@ -117,10 +129,7 @@ class CrossAttention(nn.Module):
         fold; the kernels read x as it is, skipping its zeros, the traffic-light flags mostly);
         types: (B, n) road types whose one-hot completes the inputs of encoder[0], or None."""
         first, layer_norm, last = encoder[0], encoder[1], encoder[-1]
-        f = x.shape[-1]
-        scaled = first.weight[:, :f] / torch.sqrt(norm.var + 1e-6)
-        w1 = torch.cat([scaled, first.weight[:, f:]], 1)
-        b1 = first.bias - scaled @ norm.mean
+        w1, b1 = norm.fold(first.weight, first.bias)
         pooled, p_null = TokenPool.apply(x, types, mask, w1, b1, layer_norm.weight,
                                          layer_norm.bias, layer_norm.eps,
                                          *self._scores(query, last))

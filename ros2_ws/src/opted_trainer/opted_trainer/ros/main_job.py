@@ -151,29 +151,33 @@ def summary_markdown(command: str, table: dict[str, dict[str, dict]], rows: list
         lines += [f'## {title}', '', metrics.markdown_table(
             {phase: {k: {'mean': v} for k, v in result.items() if k in SHOWN}
              for phase, result in phases.items()}), '']
+    written = bags(out)
     lines += ['Files: `student.pt` (the fine-tuned student), `log.csv` (one row per episode), '
               '`scores.json`, `curve.png`, `scores.png`'
-              + (', ' + ', '.join(f'`{b.name}/`' for b in bags(out))
+              + (', ' + ', '.join(f'`{b.name}/`' for b in written)
                  + ' (MCAP, one per session of the run; `scripts/opted replay` scores its '
-                   'episodes again)' if bags(out) else '') + '.', '']
+                   'episodes again)' if written else '') + '.', '']
     return '\n'.join(lines)
+
+
+def _bag_session(name: str) -> int | None:
+    """1 for bag/, K for bag-K/, None for any other name."""
+    if name == 'bag':
+        return 1
+    return int(name[4:]) if name.startswith('bag-') and name[4:].isdigit() else None
 
 
 def bags(out: Path) -> list[Path]:
     """The run's bags in the order they were written: bag/, then bag-2/, bag-3/, ..."""
-    found = [b for b in out.glob('bag*') if b.is_dir() and (
-        b.name == 'bag' or (b.name.startswith('bag-') and b.name[4:].isdigit()))]
-    return sorted(found, key=lambda b: 1 if b.name == 'bag' else int(b.name[4:]))
+    found = [b for b in out.glob('bag*') if b.is_dir() and _bag_session(b.name) is not None]
+    return sorted(found, key=lambda b: _bag_session(b.name))
 
 
 def next_bag(out: Path) -> Path:
     """Where this session's bag goes: out/bag, or out/bag-K after the run's earlier bags (a
     resumed run writes a new bag and leaves the earlier ones as they were)."""
     written = bags(out)
-    if not written:
-        return out / 'bag'
-    last = written[-1].name
-    return out / f'bag-{2 if last == "bag" else int(last[4:]) + 1}'
+    return out / (f'bag-{_bag_session(written[-1].name) + 1}' if written else 'bag')
 
 
 def main(argv=None) -> int:
