@@ -616,6 +616,53 @@ def test_lambda_labels_do_not_depend_on_the_batch_split():
     assert np.abs(moved.action_mean - reference.action_mean).min() > 1e-3
 
 
+class _Counting:
+    """A stateless teacher wrapper that records how many states each act call saw."""
+
+    concurrent = True
+
+    def __init__(self, teacher):
+        self.teacher, self.sizes = teacher, []
+
+    def act(self, sim):
+        self.sizes.append(sim.num_envs)
+        return self.teacher.act(sim)
+
+
+def test_lambda_acts_only_for_states_whose_log_has_steps_left():
+    scenes = load_womd_file(DATA / 'tfrecord-00000-of-01000_4.json.gz')
+    bank = pack_scenes(scenes)
+    sim = Simulator(bank, 1)
+    last = int(bank.num_steps[0]) - 1
+    steps = np.array([last - 10, 5, last - 25, 30, last - 1])          # 10, 40, 25, 40, 1 left
+    ego = sim.log_ego_state(np.zeros(5, np.int64), steps)
+    times = 0.5 * np.arange(1, 9)
+    counting = _Counting(LogReplayTeacher())
+    labels = Lambda(sim, counting, 40, workers=1).label(np.zeros(5, np.int64), steps, ego, times)
+    # One call at the states, then before step k + 1 for the states with more than k steps left.
+    left = np.array([10, 40, 25, 40, 1])
+    assert counting.sizes == [5] + [int(np.sum(left > k)) for k in range(1, 40)
+                                    if np.sum(left > k)]
+    # The same labels as driving every state all K steps: a teacher without `concurrent`.
+    stateful = _Stateful(LogReplayTeacher())
+    whole = Lambda(sim, stateful, 40).label(np.zeros(5, np.int64), steps, ego, times)
+    assert stateful.sizes == [5] * 40
+    for name in ('waypoints', 'valid', 'rollout', 'action_mean'):
+        np.testing.assert_array_equal(getattr(labels, name), getattr(whole, name), err_msg=name)
+    assert labels.valid[1].all() and labels.valid[0].sum() == 2 and not labels.valid[4].any()
+
+
+class _Stateful:
+    """The same teacher, not declared stateless: Lambda drives every state all K steps."""
+
+    def __init__(self, teacher):
+        self.teacher, self.sizes = teacher, []
+
+    def act(self, sim):
+        self.sizes.append(sim.num_envs)
+        return self.teacher.act(sim)
+
+
 def test_lambda_with_the_shipped_teacher_labels_as_its_module_does():
     from opted_teacher.lambda_labeller import teacher_sim_config
     model, payload = load_teacher(SHIPPED_TEACHER)

@@ -6,7 +6,10 @@ Given perceived agents (perception.py) instead, the traffic is those objects ext
 constant velocity, the way a real stack without the log's future would have to label.
 
 Batched and deterministic. A teacher is anything with `act(sim) -> (mean, std)`, both (N, 2) in
-physical units (acceleration m/s^2, steering rad), read from the simulator's current state.
+physical units (acceleration m/s^2, steering rad), read from the simulator's current state. One
+that keeps no state between calls says so with `concurrent = True`: Lambda then drives it from
+several threads, and acts only for the states whose log still has steps to drive (a state 2 s
+before the log's end needs 20 of the K steps, not 40).
 """
 from __future__ import annotations
 
@@ -83,6 +86,8 @@ class LogReplayTeacher:
     """Drives the recovered log actions of each scene at the env's current step (a reference
     teacher for tests and for measuring the labelling path itself)."""
 
+    concurrent = True
+
     def act(self, sim: Simulator):
         t = np.minimum(sim.state.t, sim.expert_actions.shape[1] - 1)
         mean = sim.expert_actions[sim.state.scene, t]
@@ -142,10 +147,20 @@ class Lambda:
             source, sim_scenes = self._perceived_traffic(scenes, steps, agents), np.arange(batch)
         if hasattr(self.teacher, 'reset'):
             self.teacher.reset(batch)
-        parts = np.array_split(np.arange(batch), self._parts(batch))
-        jobs = [(source, sim_scenes[p], steps[p], ego[p]) for p in parts]
+        # The log steps each state can still drive (at most K). A stateless teacher drives its
+        # states longest first, so those still driving at step k are a prefix of the part; the
+        # parts deal the sorted states out in turn and get the same work.
+        left = np.minimum(source.bank.num_steps[sim_scenes] - 1 - steps, self.horizon_steps)
+        if getattr(self.teacher, 'concurrent', False):
+            order = np.argsort(-left, kind='stable')
+            n = self._parts(batch)
+            parts = [order[p::n] for p in range(n)]
+        else:
+            parts, left = [np.arange(batch)], np.full(batch, self.horizon_steps)
+        jobs = [(source, sim_scenes[p], steps[p], ego[p], left[p]) for p in parts]
         results = run_parts(lambda job: self._drive(*job), jobs)
-        mean0, std0, rollout, reached = (np.concatenate(r) for r in zip(*results))
+        rows = np.concatenate(parts)
+        mean0, std0, rollout, reached = (_unpermute(np.concatenate(r), rows) for r in zip(*results))
         return Labels(*_resample(rollout, reached, times, self.dt), mean0, std0, rollout)
 
     def _parts(self, batch: int) -> int:
@@ -155,8 +170,11 @@ class Lambda:
             return max(1, min(self.workers, batch))
         return 2 if (os.cpu_count() or 1) >= 2 and batch >= 2 * self.min_part else 1
 
-    def _drive(self, source: Simulator, scenes, steps, ego):
-        """The teacher's K-step rollout from each state, in a fork of `source` (one env a state)."""
+    def _drive(self, source: Simulator, scenes, steps, ego, left):
+        """The teacher's K-step rollout from each state, in a fork of `source` (one env a state).
+        left: (B,) the steps each state's log has left to drive, non-increasing; from step k on
+        only the states with left >= k are stepped and acted for (the others stay where they
+        are, as the simulator keeps an env at the end of its log)."""
         batch = len(scenes)
         sim = source.fork(np.zeros(batch, np.int64))
         sim.set_ego_state(np.arange(batch), scenes, steps, ego, reset_episode=True)
@@ -166,13 +184,18 @@ class Lambda:
         reached = np.zeros((batch, self.horizon_steps + 1), bool)
         reached[:, 0] = True
         mean = mean0
+        driving = lambda k: int(np.count_nonzero(left >= k))              # noqa: E731
         for k in range(1, self.horizon_steps + 1):
-            before = sim.state.t.copy()
-            sim.step(mean)
+            live = driving(k)
+            part = sim if live == batch else sim.shard(0, live) if live else None
+            if part is not None:
+                before = part.state.t.copy()
+                part.step(mean[:live])
+                reached[:live, k] = part.state.t > before   # the log had a step left to drive
             rollout[:, k] = sim.state.ego[:, :3]
-            reached[:, k] = sim.state.t > before          # the log had a step left to drive
-            if k < self.horizon_steps:                     # (the last state's action is unused)
-                mean, _ = self.teacher.act(sim)
+            nxt = driving(k + 1)
+            if k < self.horizon_steps and nxt:             # (the last state's action is unused)
+                mean, _ = self.teacher.act(sim if nxt == batch else sim.shard(0, nxt))
         return mean0, std0, rollout, reached
 
     def _perceived_traffic(self, scenes, steps, agents) -> Simulator:
@@ -183,6 +206,13 @@ class Lambda:
         tracks = constant_velocity_tracks(agents, steps, self.horizon_steps, self.dt,
                                           bank.agent_xy.shape[1])
         return Simulator(with_agents(bank, scenes, tracks), len(scenes), self.base.config)
+
+
+def _unpermute(values, rows):
+    """values[i] belongs to state rows[i]: the same in the states' order."""
+    out = np.empty_like(values)
+    out[rows] = values
+    return out
 
 
 def _resample(rollout, reached, times, dt):
