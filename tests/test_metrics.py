@@ -381,5 +381,22 @@ def test_evaluate_drops_the_corridor_condition_on_request(tmp_path):
     assert main(['--policy', 'log', '--scenes', 'gen:target:2:5', '--out', str(out),
                  '--corridor-m', 'inf']) == 0
     payload = read_json(tmp_path / 'log.json')
-    assert payload['corridor_m'] == float('inf')
+    assert payload['corridor_m'] == float('inf') and payload['events'] == 'alpasim'
     assert payload['metrics']['corridor_exit_rate'] == 0.0
+
+
+def test_evaluate_with_pufferdrive_event_rules_records_them(tmp_path, monkeypatch):
+    """--events pufferdrive (the paper's WOMD setting) drives with those rules and says so."""
+    from opted_sim.metrics import read_json
+    from opted_trainer import evaluate
+    driven_with = []
+    real_drive = evaluate.drive
+    monkeypatch.setattr(evaluate, 'drive', lambda bank, policy, config: driven_with.append(
+        config) or real_drive(bank, policy, config))
+    assert evaluate.main(['--policy', 'log', '--scenes', 'gen:target:2:5', '--out',
+                          str(tmp_path / 'pd'), '--events', 'pufferdrive']) == 0
+    assert read_json(tmp_path / 'pd.json')['events'] == 'pufferdrive'
+    assert [(c.agent_box_scale, c.offroad_rule) for c in driven_with] == [(0.7, 'edges')]
+    main = evaluate.main
+    with pytest.raises(SystemExit):
+        main(['--policy', 'log', '--events', 'carla'])

@@ -76,6 +76,26 @@ def test_inside_the_union_of_lanes_is_never_offroad():
     assert place(sim, 20.0, 0.5, yaw=np.pi / 2).offroad[0]
 
 
+def test_pufferdrive_event_rules_count_any_road_edge_contact_and_shrink_the_other_boxes():
+    # PufferDrive's off-road rule has no lane exemption: the mis-drawn kerb between two lanes
+    # counts. Its collision check shrinks the other agents' boxes to 0.7x.
+    roads = straight_road(lanes_y=(0.0, 3.5), edges_y=(1.75,))
+    scene = pack_scenes([scene_with([(0.0, 1.8, 0.0, 2.0, 2.0)], roads=roads)])
+    alpasim = Simulator(scene, 1, SimConfig().with_events('alpasim'))
+    puffer = Simulator(scene, 1, SimConfig().with_events('pufferdrive'))
+    assert puffer.config.agent_box_scale == 0.7 and puffer.config.offroad_rule == 'edges'
+    assert not place(alpasim, 20.0, 1.75).offroad[0] and place(puffer, 20.0, 1.75).offroad[0]
+    # Off the kerb, wholly inside a lane, neither rule is off-road.
+    assert not place(alpasim, 20.0, 0.0).offroad[0] and not place(puffer, 20.0, 0.0).offroad[0]
+    # The box beside the ego (0.2 m overlap at full size) is clear of it at 0.7x.
+    assert place(alpasim, 0.0, 0.0).collision[0] == LATERAL
+    assert place(puffer, 0.0, 0.0).collision[0] == NONE
+    with pytest.raises(ValueError, match="offroad_rule.*'kerbs'"):
+        SimConfig(offroad_rule='kerbs')
+    with pytest.raises(ValueError, match="event rules 'carla'"):
+        SimConfig().with_events('carla')
+
+
 def test_route_distance_progress_and_running_completion():
     sim = sim_for()
     # The logged route runs from x = 0 to x = 90 along y = 0.

@@ -186,14 +186,15 @@ def _edge_touches(poly, ego_poly, edge):
 
 @numba.njit(cache=True)
 def is_offroad(ego_poly, segs, segd, count, slack, seg_a, seg_b, seg_type, lane_half_width,
-               ego_radius):
-    """AlpaSim's rule: not off-road while the lanes contain the ego polygon (every corner within
-    lane_half_width of a lane centreline); otherwise off-road iff the polygon touches a road edge.
+               ego_radius, lanes_contain=True):
+    """AlpaSim's rule (lanes_contain): not off-road while the lanes contain the ego polygon (every
+    corner within lane_half_width of a lane centreline); otherwise off-road iff the polygon
+    touches a road edge. PufferDrive's (not lanes_contain): off-road iff it touches a road edge.
     segd are the list's distances from a point within `slack` of the ego centre; ego_radius bounds
     the centre-to-corner distance, so farther segments are skipped (the list is sorted)."""
-    contained = True
+    contained = lanes_contain
     reach = ego_radius + lane_half_width + slack
-    for c in range(4):
+    for c in range(4 if lanes_contain else 0):
         px, py = ego_poly[c, 0], ego_poly[c, 1]
         inside = False
         for j in range(count):

@@ -36,6 +36,7 @@ class SimConfig:
     """Simulator settings. Distances in m, angles in rad, times in s."""
 
     GOAL_OBSERVATIONS = ('goal', 'command')
+    OFFROAD_RULES = ('lanes', 'edges')
 
     dt: float = field(default=0.1, metadata={'doc': 's, simulation step (the logs are 10 Hz)'})
     vehicle: VehicleParams = VehicleParams()
@@ -47,6 +48,10 @@ class SimConfig:
         'doc': 'fraction the ego box is shrunk for collision checks (AlpaSim: 2 %)'})
     agent_box_scale: float = field(default=1.0, metadata={
         'doc': 'scale of the other agents boxes in collision checks (PufferDrive uses 0.7)'})
+    offroad_rule: str = field(default='lanes', metadata={
+        'doc': "'lanes' (AlpaSim's): not off-road while the lanes contain the ego polygon (each "
+               'corner within lane_half_width_m of a lane centreline), else off-road iff it '
+               "touches a road edge. 'edges' (PufferDrive's): off-road iff it touches a road edge"})
     lane_half_width_m: float = field(default=1.75, metadata={
         'doc': 'm, an ego corner within this distance of a lane centreline is inside the lanes '
                '(half a 3.5 m lane)'})
@@ -86,9 +91,20 @@ class SimConfig:
         if self.goal_observation not in self.GOAL_OBSERVATIONS:
             raise ValueError(f'SimConfig.goal_observation must be one of '
                              f"{self.GOAL_OBSERVATIONS}, got '{self.goal_observation}'")
+        if self.offroad_rule not in self.OFFROAD_RULES:
+            raise ValueError(f'SimConfig.offroad_rule must be one of {self.OFFROAD_RULES}, got '
+                             f"'{self.offroad_rule}'")
         if not 0.0 < self.view_fov_deg <= 360.0:
             raise ValueError(f'SimConfig.view_fov_deg must lie in (0, 360], got '
                              f'{self.view_fov_deg}')
+
+    def with_events(self, rules: str) -> 'SimConfig':
+        """This config with the collision and off-road rules of one of the simulators whose
+        metrics we report (`EVENT_RULES`): 'alpasim' (the defaults) or 'pufferdrive', where the
+        paper's WOMD figures come from (other agents' boxes at 0.7x, road edges only)."""
+        if rules not in EVENT_RULES:
+            raise ValueError(f"event rules '{rules}': expected one of {tuple(EVENT_RULES)}")
+        return dataclasses.replace(self, **EVENT_RULES[rules])
 
     def bank_config(self) -> BankConfig:
         """Cell lists as long as this observation needs (memory scales with them): its road
@@ -97,6 +113,12 @@ class SimConfig:
         if self.view_fov_deg < 360.0:
             return BankConfig()
         return BankConfig(cell_segments=max(self.max_roads, 16))
+
+
+# The collision and off-road rules of AlpaSim (the metrics of Eq. (3)) and of PufferDrive (the
+# paper's WOMD evaluation); ANCHORS.md.
+EVENT_RULES = {'alpasim': {'agent_box_scale': 1.0, 'offroad_rule': 'lanes'},
+               'pufferdrive': {'agent_box_scale': 0.7, 'offroad_rule': 'edges'}}
 
 
 @dataclass(eq=False)
@@ -341,7 +363,8 @@ class Simulator:
                 c.lane_half_width_m, c.route_max_distance_m, c.goal_radius_m, self.resample_steps,
                 c.warmup_steps, c.agent_radius_m, c.route_window, c.goal_beyond_end_m,
                 c.goal_observation == 'command', _COMMAND.ahead_m, _COMMAND.turn_rad,
-                math.cos(math.radians(c.view_fov_deg / 2)), c.view_origin_m)
+                math.cos(math.radians(c.view_fov_deg / 2)), c.view_origin_m,
+                c.offroad_rule == 'lanes')
 
 
 @numba.njit(cache=True)
@@ -369,7 +392,8 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scr
                      dt, wheelbase, min_a, max_a, max_steer, max_v, rear_offset, ego_shrink,
                      agent_scale, collision_radius, lane_half_width, route_max_distance,
                      goal_radius, resample_steps, warmup_steps, agent_radius, route_window,
-                     goal_beyond, observe_command, command_ahead, command_turn, view_cos, view_x):
+                     goal_beyond, observe_command, command_ahead, command_turn, view_cos, view_x,
+                     lanes_contain):
     sc, t = scene[i], tt[i]
     j_ego = ego_agent[sc]
     x, y, yaw = ego[i, 0], ego[i, 1], ego[i, 2]
@@ -387,7 +411,7 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scr
     slack = 0.7072 * cell_m if row >= 0 else 0.0      # centre of the cell to any point in it
     ego_radius = 0.5 * np.sqrt(length * length + width * width)
     m_offroad[i] = K.is_offroad(ego_poly, segs, segd, count, slack, seg_a, seg_b, seg_type,
-                                lane_half_width, ego_radius)
+                                lane_half_width, ego_radius, lanes_contain)
     lane_d, lane_e = K.lane_alignment(segs, segd, count, slack, seg_a, seg_b, seg_dir, seg_type,
                                       cx, cy, yaw)
     m_lane_distance[i], m_lane_heading_error[i] = lane_d, lane_e
@@ -462,7 +486,7 @@ def _step_kernel(actions, polys, segs, segd, scratch_d, scratch_j, *args):
      dt, wheelbase, min_a, max_a, max_steer, max_v, rear_offset, ego_shrink, agent_scale,
      collision_radius, lane_half_width, route_max_distance, goal_radius, resample_steps,
      warmup_steps, agent_radius, route_window, goal_beyond, observe_command, command_ahead,
-     command_turn, view_cos, view_x) = args
+     command_turn, view_cos, view_x, lanes_contain) = args
     nxt = np.zeros(6)
     for i in range(actions.shape[0]):
         sc, t = scene[i], tt[i]

@@ -17,7 +17,7 @@ from opted_sim import metrics
 from opted_sim.bank import pack_scenes
 from opted_sim.closed_loop import drive, evaluate
 from opted_sim.scenes.sources import load_scene_set
-from opted_sim.simulator import SimConfig
+from opted_sim.simulator import EVENT_RULES, SimConfig
 
 
 def policy_from_args(args):
@@ -55,6 +55,10 @@ def main(argv=None) -> int:
     parser.add_argument('--corridor-m', type=float, default=metrics.MetricsConfig().corridor_m,
                         help="MetricsConfig.corridor_m: m from the logged path that fails a scene; "
                              "inf drops the corridor condition, as the paper's WOMD figures do")
+    parser.add_argument('--events', choices=tuple(EVENT_RULES), default='alpasim',
+                        help="collision and off-road rules: 'alpasim' (Eq. (3)'s metrics) or "
+                             "'pufferdrive' (where the paper's WOMD figures come from: other "
+                             "agents' boxes at 0.7x, off-road on any road-edge contact)")
     parser.add_argument('--name', default=None, help='row name in the table')
     parser.add_argument('--out', type=Path, default=None, help='write <out>.json and <out>.md')
     parser.add_argument('--per-scene', action='store_true',
@@ -71,6 +75,7 @@ def main(argv=None) -> int:
         policy, sim_config = student_policy(args, scenes), SimConfig()
     else:
         policy, sim_config = policy_from_args(args)
+    sim_config = sim_config.with_events(args.events)
     if args.through_mpc and args.policy != 'student':
         from opted_sim.control.mpc import MPCConfig
         from opted_sim.simulator import Simulator
@@ -92,6 +97,7 @@ def main(argv=None) -> int:
         # <out>.json, appended: with_suffix would cut a name with a dot ('teacher-hr-0.1-...')
         metrics.write_json(Path(f'{args.out}.json'), {'policy': name, 'scenes': args.scenes,
                                                      'corridor_m': args.corridor_m,
+                                                     'events': args.events,
                                                      'metrics': result})
         metrics.write_text_atomic(Path(f'{args.out}.md'), table)
         print(f'wrote {args.out}.json and .md')
