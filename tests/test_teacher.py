@@ -461,12 +461,12 @@ def test_lambda_is_deterministic_and_validates_requests():
         labeller.label(np.array([3]), np.array([0]), ego[:1], [1.0])
 
 
-def _randomised(model):
+def _randomised(model, seed=1, scale=0.5):
     """Every parameter and normalisation statistic away from its initial value."""
-    torch.manual_seed(1)
+    torch.manual_seed(seed)
     with torch.no_grad():
         for p in model.parameters():
-            p.normal_(0.0, 0.5)
+            p.normal_(0.0, scale)
         for norm in (model.ego_norm, model.agent_norm, model.road_norm):
             norm.mean.normal_(0.0, 1.0)
             norm.var.uniform_(0.5, 2.0)
@@ -616,10 +616,9 @@ def test_lambda_labels_do_not_depend_on_the_batch_split():
     assert np.abs(moved.action_mean - reference.action_mean).min() > 1e-3
 
 
-class _Counting:
-    """A stateless teacher wrapper that records how many states each act call saw."""
-
-    concurrent = True
+class _Stateful:
+    """A teacher wrapper that records how many states each act call saw; not declared
+    stateless, so Lambda drives every state all K steps."""
 
     def __init__(self, teacher):
         self.teacher, self.sizes = teacher, []
@@ -627,6 +626,12 @@ class _Counting:
     def act(self, sim):
         self.sizes.append(sim.num_envs)
         return self.teacher.act(sim)
+
+
+class _Counting(_Stateful):
+    """The same, declared stateless (`concurrent`)."""
+
+    concurrent = True
 
 
 def test_lambda_acts_only_for_states_whose_log_has_steps_left():
@@ -650,17 +655,6 @@ def test_lambda_acts_only_for_states_whose_log_has_steps_left():
     for name in ('waypoints', 'valid', 'rollout', 'action_mean'):
         np.testing.assert_array_equal(getattr(labels, name), getattr(whole, name), err_msg=name)
     assert labels.valid[1].all() and labels.valid[0].sum() == 2 and not labels.valid[4].any()
-
-
-class _Stateful:
-    """The same teacher, not declared stateless: Lambda drives every state all K steps."""
-
-    def __init__(self, teacher):
-        self.teacher, self.sizes = teacher, []
-
-    def act(self, sim):
-        self.sizes.append(sim.num_envs)
-        return self.teacher.act(sim)
 
 
 def test_lambda_with_the_shipped_teacher_labels_as_its_module_does():
@@ -856,3 +850,60 @@ def test_a_teacher_trained_with_resampled_goals_labels_with_them(tmp_path):
     assert train.main(['--run-dir', str(tmp_path / 'resampled'), '--scenes', 'gen:target:2',
                        '--iterations', '2', '--num-envs', '4', '--rollout-steps', '4',
                        '--threads', '1']) == 2
+
+
+def test_an_ensemble_teacher_acts_as_its_members_average_and_labels_through_lambda(tmp_path):
+    from opted_teacher.ensemble import main as ensemble_main
+    from opted_teacher.lambda_labeller import recorded_sim_config
+    from opted_teacher.policy import TeacherEnsemble, save_teacher
+    scenes = load_womd_file(DATA / 'tfrecord-00004-of-01000_157.json.gz')
+    bank = pack_scenes(scenes)
+    config = SimConfig(max_agents=8, max_roads=16)
+    members = [_randomised(build_teacher(TeacherConfig(width=16, heads=2)), seed, 0.3).eval()
+               for seed in (1, 2, 3)]
+    paths = []
+    for k, model in enumerate(members):
+        paths.append(tmp_path / f'm{k}.pt')
+        save_teacher(paths[-1], model, {'sim_config': recorded_sim_config(config)})
+    out = tmp_path / 'ensemble.pt'
+    assert ensemble_main(['--members', ','.join(map(str, paths)), '--out', str(out)]) == 0
+    ensemble, payload = load_teacher(out)            # (weights_only, as every teacher.pt)
+    assert type(ensemble) is TeacherEnsemble and ensemble.config.members == 3
+    assert payload['sim_config'] == recorded_sim_config(config)
+
+    sim = Simulator(bank, bank.num_scenes, config)
+    sim.reset(np.arange(bank.num_scenes))
+    obs = obs_to_torch(sim.obs)
+    with torch.no_grad():
+        outs = [[x.detach() for x in m(obs, None, 'reference')[:3]] for m in members]
+        mean, log_std, value, state = ensemble(obs, None, 'reference')
+    np.testing.assert_allclose(mean, sum(o[0] for o in outs) / 3, atol=1e-6)
+    np.testing.assert_allclose(log_std, sum(o[1] for o in outs) / 3, atol=1e-6)
+    np.testing.assert_allclose(value, sum(o[2] for o in outs) / 3, atol=1e-6)
+    assert state is None and np.ptp(mean.numpy(), 0).min() > 1e-3     # the states differ
+    # Lambda's fast path (one AttentionInference per member) acts as the module does.
+    actor = TorchTeacher(ensemble)
+    assert actor.concurrent
+    actor.reset(sim.num_envs)
+    fast_mean, fast_std = actor.act(sim)
+    np.testing.assert_allclose(fast_mean, (mean * torch.tensor(ACTION_SCALE)).numpy(), atol=1e-5)
+    labels = Lambda(Simulator(bank, 1, config), actor, 20).label(
+        np.arange(bank.num_scenes), np.zeros(bank.num_scenes, np.int64),
+        sim.log_ego_state(np.arange(bank.num_scenes), np.zeros(bank.num_scenes, np.int64)),
+        [0.5, 1.0, 2.0])
+    np.testing.assert_allclose(labels.action_mean, fast_mean, atol=1e-6)
+
+    # Members trained in other simulator settings, or not attention teachers, are refused.
+    other = tmp_path / 'other.pt'
+    save_teacher(other, members[0], {'sim_config': recorded_sim_config(
+        dataclasses.replace(config, max_roads=32))})
+    assert ensemble_main(['--members', f'{paths[0]},{other}', '--out',
+                          str(tmp_path / 'x.pt')]) == 2
+    puffer = tmp_path / 'puffer.pt'
+    save_teacher(puffer, build_teacher(TeacherConfig(kind='puffer', width=16, hidden=16)))
+    assert ensemble_main(['--members', f'{paths[0]},{puffer}', '--out',
+                          str(tmp_path / 'y.pt')]) == 2
+    assert not (tmp_path / 'x.pt').exists() and not (tmp_path / 'y.pt').exists()
+    with pytest.raises(ValueError, match='PPO trains one teacher'):
+        PPOTrainer(sim, DenseRouteReward(), PPOConfig(num_envs=bank.num_scenes),
+                   dataclasses.replace(ensemble.config))

@@ -28,7 +28,7 @@ from opted_teacher.labeller import (
     LabelBatch, LabelRequestError, StudentStates, UnknownSceneError, validate_times,
 )
 from opted_teacher.perception import PerceivedAgents, constant_velocity_tracks
-from opted_teacher.policy import ACTION_SCALE, AttentionTeacher
+from opted_teacher.policy import ACTION_SCALE, AttentionTeacher, TeacherEnsemble
 from opted_teacher.ppo import obs_to_torch
 from opted_teacher.workers import in_worker, run_parts
 
@@ -42,7 +42,8 @@ class TorchTeacher:
     """A trained teacher network as a Lambda teacher (mean actions; recurrent ones start fresh).
 
     An AttentionTeacher runs through `AttentionInference` (the same mean actions up to float32
-    rounding at a fraction of the cost), rebuilt whenever the module's weights have changed."""
+    rounding at a fraction of the cost), rebuilt whenever the module's weights have changed; a
+    TeacherEnsemble through one per member, averaged as its forward averages them."""
 
     def __init__(self, model: torch.nn.Module):
         self.model = model.eval()
@@ -57,15 +58,17 @@ class TorchTeacher:
     @property
     def concurrent(self) -> bool:
         """act may run in several threads at once (on different simulators): no recurrent state."""
-        return type(self.model) is AttentionTeacher
+        return type(self.model) in (AttentionTeacher, TeacherEnsemble)
 
     def _inference(self):
-        if type(self.model) is not AttentionTeacher:
+        """The AttentionInference of each attention teacher in the model (None: a recurrent one)."""
+        if not self.concurrent:
             return None
         tensors = [*self.model.parameters(), *self.model.buffers()]
         key = tensor_versions(tensors)
         if key != self._fast_key:
-            self._fast, self._fast_key = AttentionInference(self.model), key
+            members = self.model.members if type(self.model) is TeacherEnsemble else [self.model]
+            self._fast, self._fast_key = [AttentionInference(m) for m in members], key
         return self._fast
 
     def act(self, sim: Simulator):
@@ -73,7 +76,9 @@ class TorchTeacher:
         with torch.inference_mode():
             obs = obs_to_torch(sim.obs)
             if fast is not None:
-                mean, log_std = fast(obs)
+                outs = [member(obs) for member in fast]
+                mean, log_std = outs[0] if len(outs) == 1 else (
+                    torch.stack(x).mean(0) for x in zip(*outs))
             else:
                 if self._state is not None and self._state[0].shape[0] != sim.num_envs:
                     self.reset(sim.num_envs)

@@ -18,6 +18,7 @@ agent_mask (B, M), roads (B, R, 7), road_type (B, R), road_mask (B, R).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -40,6 +41,9 @@ class TeacherConfig:
     heads: int = field(default=4, metadata={'doc': 'attention heads'})
     hidden: int = field(default=256, metadata={'doc': 'LSTM size of the PufferDrive baseline'})
     init_log_std: float = field(default=-0.5, metadata={'doc': 'initial log-std (normalised units)'})
+    members: int = field(default=1, metadata={
+        'doc': 'attention teachers acting as one (`TeacherEnsemble`, assembled from trained ones '
+               'by `scripts/opted ensemble-teacher`; PPO trains one)'})
 
 
 class RunningNorm(nn.Module):
@@ -328,7 +332,45 @@ class PufferBaseline(nn.Module):
         return self.project(torch.cat([ego, agents, roads], -1))
 
 
+class TeacherEnsemble(nn.Module):
+    """Attention teachers that act as one: its mean action, log-std and value are the averages of
+    its members' (each member sees the same observation through its own normalisation). Still
+    Markov: no state between steps. Built from trained teachers (`ensemble_of`), not trained."""
+
+    def __init__(self, config: TeacherConfig):
+        super().__init__()
+        if config.kind != 'attention' or config.members < 2:
+            raise ValueError(f'TeacherEnsemble: needs kind attention and members >= 2, got '
+                             f"'{config.kind}' x {config.members}")
+        self.config = config
+        one = dataclasses.replace(config, members=1)
+        self.members = nn.ModuleList(AttentionTeacher(one) for _ in range(config.members))
+
+    def initial_state(self, batch: int):
+        return None
+
+    def forward(self, obs, state=None, path: str = 'auto'):
+        outs = [member(obs, None, path) for member in self.members]
+        mean, log_std, value = (torch.stack(x).mean(0) for x in list(zip(*outs))[:3])
+        return mean, log_std, value, None
+
+
+def ensemble_of(teachers: list[nn.Module]) -> TeacherEnsemble:
+    """A TeacherEnsemble holding copies of trained AttentionTeachers of one network config."""
+    if len(teachers) < 2 or any(type(t) is not AttentionTeacher for t in teachers):
+        raise ValueError('ensemble_of: needs two or more attention teachers')
+    configs = {dataclasses.astuple(t.config) for t in teachers}
+    if len(configs) != 1:
+        raise ValueError(f'ensemble_of: the teachers have different network configs: {configs}')
+    ensemble = TeacherEnsemble(dataclasses.replace(teachers[0].config, members=len(teachers)))
+    for member, teacher in zip(ensemble.members, teachers):
+        member.load_state_dict(teacher.state_dict())
+    return ensemble.eval()
+
+
 def build_teacher(config: TeacherConfig) -> nn.Module:
+    if config.members != 1:
+        return TeacherEnsemble(config)
     if config.kind == 'attention':
         return AttentionTeacher(config)
     if config.kind == 'puffer':

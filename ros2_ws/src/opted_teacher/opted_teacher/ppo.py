@@ -195,6 +195,10 @@ class PPOTrainer:
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
         self.device = torch.device(device)
+        if teacher.members != 1:
+            raise ValueError(f'PPO trains one teacher, got TeacherConfig.members={teacher.members} '
+                             '(an ensemble is assembled from trained ones: scripts/opted '
+                             'ensemble-teacher)')
         self.model = build_teacher(teacher).to(self.device)
         # (fused: one kernel over all parameters, ~1 ms a step less than the per-tensor loop)
         self.optimiser = torch.optim.Adam(self.model.parameters(), lr=config.lr, eps=1e-5,

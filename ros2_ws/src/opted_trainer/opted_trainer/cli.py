@@ -25,6 +25,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
                    'replay the real WOMD logs through the simulator and report the exceptions'),
     'train-teacher': ('opted_teacher.train:main',
                       'PPO training of the privileged teacher (resumable run folder)'),
+    'ensemble-teacher': ('opted_teacher.ensemble:main',
+                         'one teacher checkpoint acting as the average of several trained '
+                         'attention teachers'),
     'pretrain-student': ('opted_student.bc:main',
                          'behaviour-cloning pre-training of a camera student on rendered logs '
                          '(resumable run folder)'),
