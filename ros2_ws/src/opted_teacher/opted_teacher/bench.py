@@ -24,6 +24,11 @@ BASELINE_TEACHERS = (repo_root() / 'checkpoints' / 'teacher-lstm-sparse' / 'teac
                      repo_root() / 'checkpoints' / 'teacher-lstm-dense' / 'teacher.pt')
 
 
+def _kind(config: TeacherConfig) -> str:
+    """'attention', 'puffer', or 'attention x3' for an ensemble of three."""
+    return config.kind + (f' x{config.members}' if config.members > 1 else '')
+
+
 def _parser(prog: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog)
     p.add_argument('--scenes', default='womd:train', help='scene set')
@@ -109,7 +114,7 @@ def label(argv=None) -> int:
     bank = sim.bank
     labeller = Lambda(sim, TorchTeacher(model), 40, workers=args.workers)
     c = model.config
-    print(f'teacher: {args.teacher} ({c.kind}, width {c.width}, {c.heads} heads); observation '
+    print(f'teacher: {args.teacher} ({_kind(c)}, width {c.width}, {c.heads} heads); observation '
           f'{sim.config.max_agents} agents / {sim.config.max_roads} roads; {bank.num_scenes} '
           f'scenes of {args.scenes}')
     rng = np.random.default_rng(0)
@@ -165,10 +170,11 @@ def teacher(argv=None) -> int:
                        for name, fn in (('forward_ms', module), ('act_ms', lambda: actor.act(sim)))}
         params = sum(t.numel() for t in model.parameters())
         c = model.config
-        print(f'{path}: {c.kind}, {params:,} parameters; batch {args.batch} '
+        print(f'{path}: {_kind(c)}, {params:,} parameters; batch {args.batch} '
               f'({sim.config.max_agents} agents / {sim.config.max_roads} roads), {args.threads} '
               f"threads: forward {timings['forward_ms']:.1f} ms, TorchTeacher.act "
               f"{timings['act_ms']:.1f} ms (median of {args.repeats})")
-        out[str(path)] = {'kind': c.kind, 'parameters': params, 'batch': args.batch, **timings}
+        out[str(path)] = {'kind': c.kind, 'members': c.members, 'parameters': params,
+                          'batch': args.batch, **timings}
     print(json.dumps(out))
     return 0
