@@ -13,29 +13,23 @@ import sys
 from pathlib import Path
 
 from opted_teacher.lambda_labeller import recorded_sim_config, teacher_sim_config
-from opted_teacher.policy import AttentionTeacher, ensemble_of, load_teacher, save_teacher
+from opted_teacher.policy import ensemble_of, load_teacher, save_teacher
 
 
 def build(paths: list[Path]):
     """(the ensemble, its checkpoint's extra entries) of the teacher checkpoints at `paths`."""
-    teachers, configs = [], []
+    teachers, settings = [], []
     for path in paths:
         model, payload = load_teacher(path)
-        if type(model) is not AttentionTeacher:
-            raise ValueError(f'{path}: a {type(model).__name__}, not an attention teacher')
         teachers.append(model)
-        configs.append(teacher_sim_config(payload))
-        if configs[-1] != configs[0]:
-            first, this = recorded_sim_config(configs[0]), recorded_sim_config(configs[-1])
-            field = next(k for k in first if first[k] != this[k])
-            raise ValueError(f'{path}: trained with sim_config.{field}={this[field]!r}, '
-                             f'{paths[0]} with {first[field]!r}')
-        if model.config != teachers[0].config:
-            raise ValueError(f'{path}: network config {model.config} differs from '
-                             f"{paths[0]}'s {teachers[0].config}")
-    extra = {'sim_config': recorded_sim_config(configs[0]),
-             'members': [str(p) for p in paths]}
-    return ensemble_of(teachers), extra
+        settings.append(recorded_sim_config(teacher_sim_config(payload)))
+        first, this = settings[0], settings[-1]
+        differ = [k for k in first if first[k] != this[k]]
+        if differ:
+            raise ValueError(f'{path}: trained with sim_config.{differ[0]}={this[differ[0]]!r}, '
+                             f'{paths[0]} with {first[differ[0]]!r}')
+    extra = {'sim_config': settings[0], 'members': [str(p) for p in paths]}
+    return ensemble_of(teachers, [str(p) for p in paths]), extra
 
 
 def main(argv=None) -> int:

@@ -189,16 +189,15 @@ class Lambda:
         reached = np.zeros((batch, self.horizon_steps + 1), bool)
         reached[:, 0] = True
         mean = mean0
-        driving = lambda k: int(np.count_nonzero(left >= k))              # noqa: E731
+        driving = np.count_nonzero(left[:, None] >= np.arange(self.horizon_steps + 2), 0)
         for k in range(1, self.horizon_steps + 1):
-            live = driving(k)
+            live, nxt = int(driving[k]), int(driving[k + 1])      # states stepped at k, k + 1
             part = sim if live == batch else sim.shard(0, live) if live else None
             if part is not None:
                 before = part.state.t.copy()
                 part.step(mean[:live])
                 reached[:live, k] = part.state.t > before   # the log had a step left to drive
             rollout[:, k] = sim.state.ego[:, :3]
-            nxt = driving(k + 1)
             if k < self.horizon_steps and nxt:             # (the last state's action is unused)
                 mean, _ = self.teacher.act(sim if nxt == batch else sim.shard(0, nxt))
         return mean0, std0, rollout, reached

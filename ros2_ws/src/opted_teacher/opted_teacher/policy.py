@@ -355,13 +355,18 @@ class TeacherEnsemble(nn.Module):
         return mean, log_std, value, None
 
 
-def ensemble_of(teachers: list[nn.Module]) -> TeacherEnsemble:
-    """A TeacherEnsemble holding copies of trained AttentionTeachers of one network config."""
-    if len(teachers) < 2 or any(type(t) is not AttentionTeacher for t in teachers):
-        raise ValueError('ensemble_of: needs two or more attention teachers')
-    configs = {dataclasses.astuple(t.config) for t in teachers}
-    if len(configs) != 1:
-        raise ValueError(f'ensemble_of: the teachers have different network configs: {configs}')
+def ensemble_of(teachers: list[nn.Module], names: list[str] | None = None) -> TeacherEnsemble:
+    """A TeacherEnsemble holding copies of trained AttentionTeachers of one network config;
+    `names` (e.g. their files) name the one refused."""
+    names = names or [f'teacher {k}' for k in range(len(teachers))]
+    if len(teachers) < 2:
+        raise ValueError(f'ensemble_of: needs two or more attention teachers, got {len(teachers)}')
+    for name, teacher in zip(names, teachers):
+        if type(teacher) is not AttentionTeacher:
+            raise ValueError(f'{name}: a {type(teacher).__name__}, not an attention teacher')
+        if teacher.config != teachers[0].config:
+            raise ValueError(f'{name}: network config {teacher.config} differs from '
+                             f"{names[0]}'s {teachers[0].config}")
     ensemble = TeacherEnsemble(dataclasses.replace(teachers[0].config, members=len(teachers)))
     for member, teacher in zip(ensemble.members, teachers):
         member.load_state_dict(teacher.state_dict())
