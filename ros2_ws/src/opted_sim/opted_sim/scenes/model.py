@@ -181,6 +181,8 @@ class Scene:
     ego, sharing arrays (`with_ego`).
     scene_id: unique, "<source name>#<ego track id>".
     origin: (2,) float64, the source coordinates of this frame's (0, 0).
+    tracks_to_predict: (M,) int64, agent indices the source marks for prediction (WOMD's
+        `tracks_to_predict`; empty where the source has none).
     """
 
     scene_id: str
@@ -191,6 +193,8 @@ class Scene:
     lights: TrafficLights
     ego_index: int
     dt: float = 0.1
+    tracks_to_predict: np.ndarray = dataclasses.field(
+        default_factory=lambda: np.zeros(0, np.int64))
 
     @property
     def num_steps(self) -> int:
@@ -232,6 +236,10 @@ class Scene:
             road = int(np.searchsorted(r.offsets, np.nonzero(~np.isfinite(r.points).all(1))[0][0],
                                        side='right') - 1)
             raise SceneFormatError(f'{where}: road {road}: field geometry is not finite')
+        predict = np.asarray(self.tracks_to_predict)
+        if predict.ndim != 1 or np.any((predict < 0) | (predict >= a.num_agents)):
+            raise SceneFormatError(f'{where}: tracks_to_predict must be agent indices in '
+                                   f'0..{a.num_agents - 1}')
         if self.lights.states.shape != (len(self.lights.lanes), steps):
             raise SceneFormatError(f'{where}: lights.states must have shape (S, {steps})')
         return self

@@ -30,7 +30,9 @@ MANIFEST = 'manifest.json'
 
 _PARTS = (('roads', RoadGraph), ('agents', AgentLogs), ('lights', TrafficLights))
 _ARRAY_FIELDS = tuple(f'{part}.{f.name}' for part, kind in _PARTS
-                      for f in dataclasses.fields(kind)) + ('origin',)
+                      for f in dataclasses.fields(kind)) + ('origin', 'tracks_to_predict')
+# Fields a shard written before they existed may lack; they load as their empty default.
+_OPTIONAL_FIELDS = {'tracks_to_predict': np.zeros(0, np.int64)}
 
 
 def _array(scene: Scene, name: str) -> np.ndarray:
@@ -81,6 +83,9 @@ def load_scenes(path: str | os.PathLike) -> list[Scene]:
         count = len(data['scene_id'])
         fields = {}
         for name in _ARRAY_FIELDS:
+            if name in _OPTIONAL_FIELDS and name not in data:
+                fields[name] = [_OPTIONAL_FIELDS[name]] * count
+                continue
             shapes = data[f'{name}.shape']
             sizes = np.prod(shapes, axis=1)
             if shapes.shape[0] != count or sizes.sum() != data[name].size:
@@ -95,6 +100,7 @@ def load_scenes(path: str | os.PathLike) -> list[Scene]:
                                for f in dataclasses.fields(kind)}) for part, kind in _PARTS}
         scene = Scene(scene_id=str(data['scene_id'][i]), source=str(data['source'][i]),
                       origin=fields['origin'][i], ego_index=int(data['ego_index'][i]),
+                      tracks_to_predict=fields['tracks_to_predict'][i].astype(np.int64),
                       dt=float(data['dt'][i]), **parts)
         scenes.append(scene.validate(f'{path}: scene {i} ({scene.scene_id})'))
     return scenes
