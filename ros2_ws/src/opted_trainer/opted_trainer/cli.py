@@ -2,11 +2,20 @@
 
 Every command is a `main(argv) -> int` with its own argparse (so `--help` works on each), named
 here by module path and imported only when run: `opted --help` stays instant.
+
+Two options work with every command, anywhere on the line:
+  --skip-bad   list and leave out scene files that cannot be read instead of stopping on the
+               first (sets OPTED_SKIP_BAD=1, so processes the command starts do the same)
+  --debug      debug-level logs (what a loader inferred, per file) and, on an error, the traceback
+An error in what the user gave (a bad scene file, a refused checkpoint, a bad value) prints one
+line naming the file and field and exits with status 2.
 """
 from __future__ import annotations
 
 import argparse
 import importlib
+import logging
+import os
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -41,6 +50,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'replay': ('opted_trainer.replay:main',
                'score a bag of `opted graph --bag` again without ROS: metrics, summary PNG, '
                "bird's-eye MP4; --relabel labels its states with a teacher"),
+    'scenes': ('opted_sim.scenes.report:main',
+               'what a scene set holds (files, ego-episodes, durations, agents per source) and '
+               "--png a bird's-eye sheet: check your own data before training on it"),
     'contact-sheet': ('opted_sim.render.contact_sheet:main',
                       'PNG of camera frames next to bird\'s-eye views of the same states'),
     'bench': ('opted_trainer.cli:bench', 'benchmarks: `opted bench <name> --help`'),
@@ -48,6 +60,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 BENCHES: dict[str, tuple[str, str]] = {
     'sim': ('opted_sim.bench_sim:main', 'simulator agent-steps/s, forks, vs highway-env'),
+    'scenes': ('opted_sim.scenes.bench:main', 'scene files parsed per second, per format, one core'),
     'render': ('opted_sim.render.bench:main', 'camera frames/s at 256x128 and 512x320, one core'),
     'mpc': ('opted_sim.control.bench_mpc:main', 'MPC solve time per step, per solver'),
     'ppo': ('opted_teacher.bench:ppo', 'end-to-end PPO environment steps/s'),
@@ -84,9 +97,30 @@ def bench(argv: list[str]) -> int:
                      'object with its figures.', BENCHES, argv)
 
 
+# What a user can get wrong and a command reports in one line: ValueError covers the scene
+# loaders' SceneFormatError, refused checkpoints and bad option values.
+USER_ERRORS = (ValueError, FileNotFoundError, IsADirectoryError, NotADirectoryError,
+               PermissionError)
+
+
 def main(argv: list[str] | None = None) -> int:
-    return _dispatch('opted', 'OPTED-ROS: closed-loop post-training of driving policies with a '
-                     'render-free teacher.', COMMANDS, sys.argv[1:] if argv is None else argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = '--debug' in argv
+    if '--skip-bad' in argv:
+        os.environ['OPTED_SKIP_BAD'] = '1'
+    argv = [a for a in argv if a not in ('--debug', '--skip-bad')]
+    logging.basicConfig(level=logging.WARNING, format='%(name)s: %(levelname)s: %(message)s')
+    logging.getLogger('opted').setLevel(logging.DEBUG if debug else logging.INFO)
+    try:
+        return _dispatch('opted', 'OPTED-ROS: closed-loop post-training of driving policies with '
+                         'a render-free teacher.', COMMANDS, argv)
+    except USER_ERRORS as error:
+        if debug:
+            raise
+        command = next((a for a in argv if a in COMMANDS), '')
+        print(f'opted {command}: error: {error} (--debug shows the traceback)'.replace(
+            'opted : ', 'opted: '), file=sys.stderr)
+        return 2
 
 
 if __name__ == '__main__':

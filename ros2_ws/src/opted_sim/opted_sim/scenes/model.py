@@ -18,6 +18,10 @@ class SceneFormatError(ValueError):
     """A scene file or array that violates the model; the message names file, element and field."""
 
 
+class NoEgoError(SceneFormatError):
+    """A well-formed scene file in which no agent qualifies as the controlled ego."""
+
+
 class RoadType(IntEnum):
     LANE = 1          # lane centreline, in driving direction
     ROAD_EDGE = 2     # kerb / boundary of the drivable surface

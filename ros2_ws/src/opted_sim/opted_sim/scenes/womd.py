@@ -1,15 +1,23 @@
-"""Loader for real WOMD scenes in GPUDrive's JSON format (gzipped), into the scene model.
+"""Loader for real WOMD scenes in the JSON layouts of GPUDrive and Nocturne (gzipped or not).
 
-Format quirks handled (see shared/data/README.md): headings in unwrapped degrees in the older files
-(those without `metadata`), radians in the newer; invalid steps filled with -10000; coordinates with
-a large offset (shifted to a per-file origin); no SDC index in the older files (every vehicle valid
-over the whole log that moves at least `min_ego_travel_m` becomes its own ego-episode); no lane
-connectivity (inferred from geometry, `lane_graph.py`).
+Every layout of data/womd and data/womd-extra (see their READMEs) loads:
+- GPUDrive old / intermediate / new, Nocturne, converted ScenarioNet: objects hold lists of
+  {x, y[, z]} points; Nocturne columnar: `position` / `velocity` as {"x": [...], "y": [...]}.
+- Heading units differ by layout (unwrapped degrees, radians, unwrapped radians) and no field
+  says which: they are inferred per file from the logged velocities (whichever reading points
+  the moving agents' boxes along their velocity; `_heading_in_degrees`), said at debug level.
+- Invalid steps hold -10000; coordinates carry a large offset (shifted to a per-file origin).
+- No SDC index in the older files: every vehicle valid over the whole log that moves at least
+  `min_ego_travel_m` becomes its own ego-episode (said at debug level).
+- Objects whose box is recorded as 0 x 0 m (Nocturne files, where the first state was invalid)
+  get their type's typical box (`WomdConfig.default_box_m`), said at debug level.
+- No lane connectivity: inferred from geometry (`lane_graph.py`).
 """
 from __future__ import annotations
 
 import gzip
 import json
+import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,11 +26,12 @@ import numpy as np
 
 from opted_sim.scenes.lane_graph import LaneGraphConfig, infer_lane_graph
 from opted_sim.scenes.model import (
-    AgentLogs, AgentType, LightState, LineColour, LineStyle, RoadGraph, RoadType, Scene,
-    SceneFormatError, TrafficLights,
+    AgentLogs, AgentType, LightState, LineColour, LineStyle, NoEgoError, RoadGraph, RoadType,
+    Scene, SceneFormatError, TrafficLights,
 )
 
 FILL = -10000.0
+LOG = logging.getLogger('opted.scenes')
 _ROAD_TYPES = {'lane': RoadType.LANE, 'road_edge': RoadType.ROAD_EDGE,
                'road_line': RoadType.ROAD_LINE, 'crosswalk': RoadType.CROSSWALK,
                'speed_bump': RoadType.SPEED_BUMP, 'stop_sign': RoadType.STOP_SIGN,
@@ -42,6 +51,9 @@ _AGENT_TYPES = {'vehicle': AgentType.VEHICLE, 'pedestrian': AgentType.PEDESTRIAN
 class WomdConfig:
     min_ego_travel_m: float = field(default=5.0, metadata={
         'doc': 'm, an ego candidate (files without SDC) must move at least this far'})
+    default_box_m: tuple = field(default=((4.5, 2.0), (0.8, 0.8), (1.8, 0.8)), metadata={
+        'doc': 'm, (length, width) of a vehicle, pedestrian and cyclist whose file records a '
+               '0 x 0 box'})
     lane_graph: LaneGraphConfig = LaneGraphConfig()
 
 
@@ -74,6 +86,10 @@ class _Reader:
         return value
 
     def points(self, seq, where: str, key: str, steps: int | None = None) -> np.ndarray:
+        if isinstance(seq, dict) and steps is not None:     # Nocturne's columnar layout
+            columns = [self.numbers(seq.get(axis), where, f'{key}.{axis}', steps)
+                       for axis in ('x', 'y')]
+            return np.stack(columns, axis=1)
         if not isinstance(seq, list) or (steps is not None and len(seq) != steps):
             got = len(seq) if isinstance(seq, list) else type(seq).__name__
             self.fail(where, f"field '{key}' has {got} entries, expected {steps}")
@@ -107,7 +123,6 @@ def load_womd_file(path: str | os.PathLike, config: WomdConfig = WomdConfig()) -
     if not objects:
         reader.fail('top level', "field 'objects' is empty")
     metadata = raw.get('metadata')
-    in_degrees = not isinstance(metadata, dict)
     steps = len(reader.get(objects[0], 'valid', 'objects[0]', list))
     name = Path(path).name.split('.json')[0]
 
@@ -119,6 +134,7 @@ def load_womd_file(path: str | os.PathLike, config: WomdConfig = WomdConfig()) -
     size = np.zeros((count, 3))
     types = np.zeros(count, np.int8)
     ids = np.arange(count, dtype=np.int64)
+    boxed: list[int] = []
     for i, obj in enumerate(objects):
         where = f'objects[{i}]'
         v = reader.get(obj, 'valid', where, list)
@@ -128,13 +144,19 @@ def load_womd_file(path: str | os.PathLike, config: WomdConfig = WomdConfig()) -
         xy[i] = reader.points(reader.get(obj, 'position', where), where, 'position', steps)
         vel[i] = reader.points(reader.get(obj, 'velocity', where), where, 'velocity', steps)
         yaw[i] = reader.numbers(reader.get(obj, 'heading', where), where, 'heading', steps)
+        types[i] = _AGENT_TYPES.get(reader.get(obj, 'type', where, str), AgentType.UNKNOWN)
         for k, key in enumerate(('length', 'width')):
             value = reader.get(obj, key, where, (int, float))
-            if not np.isfinite(value) or value <= 0:
+            if not np.isfinite(value) or value < 0:
                 reader.fail(where, f"field '{key}' must be positive, got {value}")
             size[i, k] = value
+        if size[i, 0] == 0 and size[i, 1] == 0:
+            boxed.append(i)
+            size[i, :2] = config.default_box_m[max(int(types[i]), 1) - 1]
+        elif size[i, 0] <= 0 or size[i, 1] <= 0:
+            reader.fail(where, f"fields 'length', 'width' must be positive, got "
+                               f"{size[i, 0]} x {size[i, 1]}")
         size[i, 2] = float(obj.get('height', 0.0) or 0.0)
-        types[i] = _AGENT_TYPES.get(reader.get(obj, 'type', where, str), AgentType.UNKNOWN)
         if 'id' in obj:
             ids[i] = int(obj['id'])
         # The exact -10000 fill marks invalid steps even where `valid` claims otherwise (real
@@ -145,6 +167,13 @@ def load_womd_file(path: str | os.PathLike, config: WomdConfig = WomdConfig()) -
         if bad.any():
             reader.fail(where, f"field 'position' or 'heading' is not finite at step "
                                f"{int(np.argmax(bad))}")
+    in_degrees, why = _heading_in_degrees(yaw, vel, valid, isinstance(metadata, dict))
+    LOG.debug('%s: heading in %s (inferred: %s)', path, 'degrees' if in_degrees else 'radians',
+              why)
+    if boxed:
+        LOG.debug('%s: %d objects record a 0 x 0 box (objects %s); given their type\'s typical '
+                  'box', path, len(boxed), ', '.join(map(str, boxed[:8])) +
+                  (', ...' if len(boxed) > 8 else ''))
     if in_degrees:
         yaw = np.deg2rad(yaw)
     yaw = np.pi - np.mod(np.pi - yaw, 2.0 * np.pi)
@@ -194,20 +223,51 @@ def load_womd_file(path: str | os.PathLike, config: WomdConfig = WomdConfig()) -
                        height=size[:, 2].astype(np.float32), types=types, ids=ids)
     base = Scene(scene_id=name, source='womd', origin=origin, roads=graph, agents=agents,
                  lights=lights, ego_index=0)
-    scenes = [base.with_ego(e, f'{name}#{ids[e]}') for e in _ego_candidates(metadata, agents, config)]
+    egos = _ego_candidates(metadata, agents, config, path)
+    if not egos:
+        raise NoEgoError(f'{path}: objects: no usable ego: no SDC index and no vehicle valid at '
+                         f'every step that moves at least {config.min_ego_travel_m} m')
+    scenes = [base.with_ego(e, f'{name}#{ids[e]}') for e in egos]
     for scene in scenes:
         scene.validate(path)
     return scenes
 
 
-def _ego_candidates(metadata, agents: AgentLogs, config: WomdConfig) -> list[int]:
+def _heading_in_degrees(heading: np.ndarray, velocity: np.ndarray, valid: np.ndarray,
+                        has_metadata: bool) -> tuple[bool, str]:
+    """Whether a file's headings are degrees, and why: the reading under which the boxes of agents
+    moving faster than 2 m/s point along their velocity (median angular error) wins. A file with
+    no such agent falls back on its layout (GPUDrive's newer files, with `metadata`, are radians;
+    the older ones degrees) unless a value beyond 2 pi proves degrees."""
+    speed = np.linalg.norm(velocity, axis=-1)
+    moving = valid & (speed > 2.0)
+    if moving.sum() >= 5:
+        course = np.arctan2(velocity[..., 1], velocity[..., 0])[moving]
+        raw = heading[moving]
+        errors = {}
+        for degrees, value in ((False, raw), (True, np.deg2rad(raw))):
+            errors[degrees] = float(np.median(np.abs(np.angle(np.exp(1j * (value - course))))))
+        degrees = errors[True] < errors[False]
+        return degrees, (f'median heading-to-velocity error {errors[degrees]:.3f} rad, '
+                         f'{errors[not degrees]:.3f} rad read as '
+                         f"{'radians' if degrees else 'degrees'}")
+    if np.abs(heading[valid]).max(initial=0.0) > 2 * np.pi + 0.1:
+        return True, 'values beyond 2 pi'
+    return not has_metadata, 'too few moving agents; by layout (metadata: radians)'
+
+
+def _ego_candidates(metadata, agents: AgentLogs, config: WomdConfig, path: str = ''
+                    ) -> list[int]:
     if isinstance(metadata, dict) and isinstance(metadata.get('sdc_track_index'), int):
         sdc = metadata['sdc_track_index']
         if 0 <= sdc < agents.num_agents:
             return [sdc]
     full = agents.valid.all(axis=1) & (agents.types == AgentType.VEHICLE)
     travel = np.linalg.norm(agents.xy[:, -1] - agents.xy[:, 0], axis=1)
-    return [int(i) for i in np.nonzero(full & (travel >= config.min_ego_travel_m))[0]]
+    egos = [int(i) for i in np.nonzero(full & (travel >= config.min_ego_travel_m))[0]]
+    LOG.debug('%s: no SDC index: %d ego-episodes, the vehicles valid at every step that move '
+              'at least %.1f m', path, len(egos), config.min_ego_travel_m)
+    return egos
 
 
 def _traffic_lights(reader: _Reader, tl_states: dict, road_ids, road_types, polylines,
