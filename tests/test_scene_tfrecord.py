@@ -1,4 +1,4 @@
-"""Real WOMD Scenario records in TFRecord files: framing, CRCs, gzip, the protobuf schema, the scene.
+"""Real WOMD Scenario records in TFRecord files: framing, CRCs, gzip, the protobuf schema, scenes.
 
 The expected values come from data/womd-tfrecord/README.md and from a small protobuf wire decoder
 written here, independent of the loader's runtime-built message classes.
@@ -12,7 +12,7 @@ import google_crc32c
 import numpy as np
 import pytest
 
-from opted_sim.scenes.model import AgentType, RoadType, SceneFormatError
+from opted_sim.scenes.model import AgentType, NoEgoError, RoadType, SceneFormatError
 from opted_sim.scenes.tfrecord import TFRecordError, is_tfrecord, iter_records
 from opted_sim.scenes.womd_proto import load_tfrecord_file, scenario_classes
 
@@ -21,7 +21,7 @@ SCENARIO = DATA / 'motion_data_one_scenario.tfrecord'
 EXAMPLE = DATA / 'motion_data_one_example.tfrecord'
 
 
-# --- an independent TFRecord writer and protobuf wire decoder --------------------------------------
+# --- an independent TFRecord writer and protobuf wire decoder -------------------------------------
 
 def _masked(data: bytes) -> int:
     c = google_crc32c.value(data)
@@ -117,6 +117,9 @@ def wire():
             out['current'] = value
         elif number == 11:
             out['predict'] += [v for n, _, v in _fields(value) if n == 1]
+        elif number == 7:       # DynamicMapState.lane_states: {lane = 1, state = 2}
+            out.setdefault('signals', []).append(
+                [{n: v for n, _, v in _fields(s) if n in (1, 2)} for _, _, s in _fields(value)])
         elif number == 8:
             feature = {'id': None, 'kind': None, 'exit': [], 'left': []}
             for n, w, v in _fields(value):
@@ -142,7 +145,7 @@ def scene():
     return scenes[0]
 
 
-# --- the shipped Scenario ---------------------------------------------------------------------------
+# --- the shipped Scenario -------------------------------------------------------------------------
 
 def test_counts_match_the_readme(scene, wire):
     a = scene.agents
@@ -166,6 +169,23 @@ def test_counts_match_the_readme(scene, wire):
     scene.validate()
 
 
+def test_signal_states_follow_the_dynamic_map_states(scene, wire):
+    lights, ids = scene.lights, scene.roads.source_ids
+    assert len(wire['signals']) == 91
+    expected = {1: 1, 4: 1, 7: 1, 2: 2, 5: 2, 8: 2, 3: 3, 6: 3}     # to LightState STOP/CAUTION/GO
+    rows = {int(ids[lane]): k for k, lane in enumerate(lights.lanes)}
+    seen = set()
+    for t, frame in enumerate(wire['signals']):
+        for entry in frame:
+            lane, state = entry.get(1, 0), entry.get(2, 0)
+            seen.add(lane)
+            assert lights.states[rows[lane], t] == expected.get(state, 0)
+    assert seen == set(rows) and len(rows) == 12
+    assert (lights.states == 1).any()               # red lights in this log
+    for k, lane in enumerate(lights.lanes):         # stop points: where the lanes start
+        np.testing.assert_allclose(lights.stop_points[k], scene.roads.polyline(lane)[0], atol=1e-3)
+
+
 def test_the_ego_is_the_sdc_valid_throughout(scene, wire):
     assert wire['sdc'] == 82 and scene.ego_index == 82
     assert scene.agents.valid[82].all() and all(wire['tracks'][82]['valid'])
@@ -183,7 +203,8 @@ def test_positions_and_headings_equal_the_wire_values(scene, wire):
         assert (a.xy[i][~valid] == 0).all() and (a.yaw[i][~valid] == 0).all()
         dyaw = np.angle(np.exp(1j * (a.yaw[i][valid] - np.array(t['heading'])[valid])))
         assert np.abs(dyaw).max() < 1e-5
-    assert (a.yaw >= -np.pi).all() and (a.yaw < np.pi).all()
+    pi = np.float32(np.pi)
+    assert (a.yaw >= -pi).all() and (a.yaw < pi).all()
     # Origin: the rounded mean of the valid positions; the frame is float32-friendly.
     allxy = np.array([[x, y] for t in wire['tracks'] for x, y, v in zip(t['x'], t['y'], t['valid'])
                       if v])
@@ -244,11 +265,18 @@ def test_polygons_are_closed_and_stop_signs_are_points(scene):
     assert (r.line_colour[lines] > 0).any() and (r.line_style[lines] > 0).any()
 
 
-def test_log_replay_of_the_human_is_clean(scene):
+def test_log_replay_of_the_humans_is_clean(tmp_path, scene):
+    # The SDC stands still (red light) for all 9 s, so also replay every moving vehicle that is
+    # valid throughout as ego (the no-SDC rule): wrong headings, sizes or road edges would show as
+    # collisions or off-road here.
     from opted_sim.bank import pack_scenes
     from opted_sim.log_replay import replay_report
     from opted_sim.simulator import Simulator
-    bank = pack_scenes([scene])
+    proto = _proto()
+    proto.ClearField('sdc_track_index')
+    movers = load_tfrecord_file(_corrupt(tmp_path, _frame(proto.SerializeToString())))
+    assert len(movers) >= 5
+    bank = pack_scenes([scene] + movers)
     summary = replay_report(Simulator(bank, bank.num_scenes)).summary()
     assert summary['log_replay_clean'] == 1.0 and summary['inverse_ade_median_m'] < 0.05
 
@@ -328,7 +356,7 @@ def test_gzip_compressed_records_load_the_same_scene(tmp_path, scene):
         list(iter_records(_corrupt(tmp_path, packed[:len(packed) // 2], 'cut.tfrecord.gz')))
 
 
-# --- malformed Scenarios ----------------------------------------------------------------------------
+# --- malformed Scenarios --------------------------------------------------------------------------
 
 def _proto():
     proto = scenario_classes().Scenario()
@@ -378,7 +406,7 @@ def test_without_a_usable_sdc_every_moving_full_vehicle_is_an_ego(tmp_path):
     for track in proto.tracks:
         track.object_type = 2
     path = _corrupt(tmp_path, _frame(proto.SerializeToString()), 'peds.tfrecord')
-    with pytest.raises(SceneFormatError, match=r"record 0: no usable ego: field "
+    with pytest.raises(NoEgoError, match=r"record 0: no usable ego: field "
                                                r"'sdc_track_index' is unset"):
         load_tfrecord_file(path)
 

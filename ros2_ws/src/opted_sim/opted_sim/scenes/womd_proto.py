@@ -1,4 +1,4 @@
-"""Loader for real WOMD `waymo.open_dataset.Scenario` records in TFRecord files, into the scene model.
+"""Loader for real WOMD `waymo.open_dataset.Scenario` records (TFRecord files) into the scene model.
 
 This reads the "scenario" format of the Waymo Open Motion Dataset (e.g.
 `uncompressed/scenario/training/training.tfrecord-00000-of-01000`) without TensorFlow or the
@@ -26,10 +26,11 @@ from types import SimpleNamespace
 import numpy as np
 
 from opted_sim.scenes.model import (
-    AgentLogs, AgentType, LightState, RoadGraph, RoadType, Scene, SceneFormatError, TrafficLights,
+    AgentLogs, AgentType, LightState, NoEgoError, RoadGraph, RoadType, Scene, SceneFormatError,
+    TrafficLights,
 )
 from opted_sim.scenes.tfrecord import iter_records
-from opted_sim.scenes.womd import _LINE_KINDS, WomdConfig, _ego_candidates
+from opted_sim.scenes.womd import _LINE_KINDS, LOG, WomdConfig, _ego_candidates
 
 # Schema: message -> fields (name, number, type). Type: a scalar name or a message of this file;
 # a leading '*' marks repeated, a trailing '!' packed (as declared in the public proto), a
@@ -44,7 +45,8 @@ _WAYMO = {
     'LaneCenter': [('speed_limit_mph', 1, 'double'), ('type', 2, 'int32'),
                    ('interpolating', 3, 'bool'), ('polyline', 8, '*MapPoint'),
                    ('entry_lanes', 9, '*int64!'), ('exit_lanes', 10, '*int64!'),
-                   ('left_neighbors', 11, '*LaneNeighbor'), ('right_neighbors', 12, '*LaneNeighbor'),
+                   ('left_neighbors', 11, '*LaneNeighbor'),
+                   ('right_neighbors', 12, '*LaneNeighbor'),
                    ('left_boundaries', 13, '*BoundarySegment'),
                    ('right_boundaries', 14, '*BoundarySegment')],
     'RoadEdge': [('type', 1, 'int32'), ('polyline', 2, '*MapPoint')],
@@ -142,16 +144,26 @@ def load_tfrecord_file(path: str | os.PathLike, config: WomdConfig = WomdConfig(
 
     The ego is the SDC (`sdc_track_index`) when it is set, in range and valid at every step;
     otherwise every vehicle valid over the whole log that moves at least
-    `config.min_ego_travel_m` (womd.py's rule for files without SDC), one Scene each. Agent sizes
-    (length, width, height) are the median over the track's valid steps (tracks with no valid
-    step get 0). Scene ids are '<scenario_id>#<ego track id>'; source 'womd'.
+    `config.min_ego_travel_m` (womd.py's rule for files without SDC), one Scene each. A record
+    with neither adds no episode (said at debug level); NoEgoError only when no record of the
+    file has an ego, so one such scenario does not cost the rest of a shard.
+    Agent sizes (length, width, height) are the median over the track's valid steps (tracks with
+    no valid step get 0). Scene ids are '<scenario_id>#<ego track id>'; source 'womd'.
     """
     path = str(path)
     classes = scenario_classes()
     scenes: list[Scene] = []
+    no_ego: list[NoEgoError] = []
     for index, data in iter_records(path):
-        scenes += _record_scenes(path, index, data, config, classes)
+        try:
+            scenes += _record_scenes(path, index, data, config, classes)
+        except NoEgoError as error:
+            no_ego.append(error)
+            LOG.debug('%s', error)
     if not scenes:
+        if no_ego:
+            raise no_ego[0] if len(no_ego) == 1 else NoEgoError(
+                f'{path}: none of its {len(no_ego)} records has a usable ego ({no_ego[0]})')
         raise SceneFormatError(f'{path}: file holds no records')
     return scenes
 
@@ -162,9 +174,9 @@ class _Record:
     def __init__(self, path: str, index: int):
         self.path, self.index = path, index
 
-    def fail(self, where: str, message: str):
+    def fail(self, where: str, message: str, error=SceneFormatError):
         where = f'record {self.index}' + (f', {where}' if where else '')
-        raise SceneFormatError(f'{self.path}: {where}: {message}')
+        raise error(f'{self.path}: {where}: {message}')
 
 
 def _not_a_scenario(rec: _Record, data: bytes, classes, reason: str):
@@ -175,7 +187,7 @@ def _not_a_scenario(rec: _Record, data: bytes, classes, reason: str):
     except Exception:                      # noqa: BLE001 - any failure: not an Example either
         keys = []
     if keys and all(k.isprintable() for k in keys):
-        groups = {}                        # one key per prefix: 'roadgraph_samples/...', 'state/...'
+        groups = {}                 # one key per prefix: 'roadgraph_samples/...', 'state/...'
         for k in sorted(keys):
             groups.setdefault(k.split('/')[0], k)
         sample = ', '.join(repr(k) for k in list(groups.values())[:4])
@@ -223,10 +235,10 @@ def _record_scenes(path: str, index: int, data: bytes, config: WomdConfig, class
         else:
             egos = [sdc]
     if not egos:
-        egos = _ego_candidates(None, agents, config)
+        egos = _ego_candidates(None, agents, config, f'{path}: record {index}')
     if not egos:
         rec.fail('', f"no usable ego: field 'sdc_track_index' is {why}, and no vehicle is valid at "
-                     f"every step and moves at least {config.min_ego_travel_m} m")
+                     f"every step and moves at least {config.min_ego_travel_m} m", NoEgoError)
 
     name = scenario.scenario_id or f'{Path(path).name}:{index}'
     base = Scene(scene_id=name, source='womd', origin=origin, roads=roads, agents=agents,
@@ -283,7 +295,9 @@ def _agents(rec: _Record, tracks, steps: int) -> tuple[AgentLogs, np.ndarray]:
     vel = np.where(live, arr[..., 3:5], 0.0)
     types = np.array([_AGENT_TYPES.get(t.object_type, AgentType.UNKNOWN) for t in tracks], np.int8)
     ids = np.array([t.id for t in tracks], np.int64)
-    agents = AgentLogs(xy=xy.astype(np.float32), yaw=yaw.astype(np.float32),
+    yaw = yaw.astype(np.float32)
+    yaw[yaw >= np.float32(np.pi)] = -np.float32(np.pi)     # float32 rounding up to +pi
+    agents = AgentLogs(xy=xy.astype(np.float32), yaw=yaw,
                        velocity=vel.astype(np.float32), valid=valid,
                        length=size[:, 0].astype(np.float32), width=size[:, 1].astype(np.float32),
                        height=size[:, 2].astype(np.float32), types=types, ids=ids)
@@ -364,7 +378,8 @@ def _lights(rec: _Record, dynamic, lane_of_id: dict[int, int], roads: RoadGraph,
             origin: np.ndarray) -> TrafficLights:
     """Signal states per controlled lane (rows in order of first appearance). A signal on a lane
     the map lacks is skipped; steps with no entry for a lane, and dynamic states beyond the last
-    timestamp, are UNKNOWN / ignored. The stop point is the first one given, else the lane's start."""
+    timestamp, are UNKNOWN / ignored. The stop point is the first one given, else the lane's
+    start."""
     row_of: dict[int, int] = {}
     lanes, stops, cells = [], [], []
     for t, frame in enumerate(dynamic):
