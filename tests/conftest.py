@@ -11,6 +11,10 @@ def pytest_configure(config):
     # localhost-only discovery. Must be set before any rclpy.init().
     os.environ['ROS_DOMAIN_ID'] = str(random.SystemRandom().randint(1, 101))
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    # Tests score test splits too: their looks go to a ledger of their own, not results/.
+    import tempfile
+    os.environ['OPTED_LEDGER'] = os.path.join(tempfile.mkdtemp(prefix='opted-ledger-'),
+                                              'heldout-ledger.md')
 
 
 @pytest.fixture

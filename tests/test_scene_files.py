@@ -214,16 +214,31 @@ def test_the_new_splits_are_fixed_and_keep_overlap_groups_together():
     test_files = splits.womd_extra_files(EXTRA, 'test')
     assert test_files == [
         'tfrecord-00000-of-00150_238786b3cccc4a0e.json.gz',
+        'tfrecord-00000-of-00150_6d2a107f2e8390a.json.gz',
         'tfrecord-00000-of-00150_b065dcb23730589b.json.gz',
+        'tfrecord-00001-of-00150_c9bbd79edc48bbcb.json.gz',
         'tfrecord-00004-of-00150_74e892ddfe3b9b8.json.gz',
+        'tfrecord-00005-of-00150_a87cb50c40761580.json.gz',
         'tfrecord-00007-of-00150_d1c413df5470bfe6.json.gz',
+        'tfrecord-00009-of-00150_6ece5198f531a353.json.gz',
+        'tfrecord-00012-of-00150_204.json.gz',
+        'tfrecord-00015-of-00150_a898cbc905050656.json.gz',
+        'tfrecord-00031-of-01000_123.json.gz',
+        'tfrecord-00031-of-01000_45.json.gz',
         'tfrecord-00051-of-00150_641ead285b0c7516.json.gz',
         'tfrecord-00094-of-00150_48b0814dee9301a0.json.gz',
         'tfrecord-00358-of-01000_280.json.gz',
         'tfrecord-00358-of-01000_65.json.gz',
         'tfrecord-00754-of-01000_171.json.gz',
+        'tfrecord-ab2a72c63f8fd589.json.gz',
         'training.tfrecord-00000-of-01000_8a346109094cd5aa.json.gz',
         'training_20s.tfrecord-00000-of-01000_903f0fd7bf4a17cb.json.gz']
+    # womd-v2: the old womd:test (spent on choosing) becomes val; test holds only unseen maps
+    v2 = {s: splits.womd_v2_files(WOMD_DIR, EXTRA, s) for s in splits.THREE_WAY}
+    assert [len(v2[s]) for s in splits.THREE_WAY] == [36, 22, 20]
+    assert [p.name for p in v2['test']] == test_files
+    assert {p.name for p in v2['val']} >= set(splits.womd_files(WOMD_DIR, 'test'))
+    assert len({p.name for p in sum(v2.values(), [])}) == 78
     parts = {s: splits.womd_extra_files(EXTRA, s) for s in splits.THREE_WAY}
     assert sorted(sum(parts.values(), [])) == sorted(MANIFEST)
     groups = {r['file']: r['overlap_group']
@@ -267,3 +282,22 @@ def test_scenes_command_reports_each_source_and_draws_a_sheet(tmp_path, capsys):
     import cv2
     image = cv2.imread(str(png))
     assert image is not None and image.shape[1] == 4 * 320 and image.std() > 10
+
+
+def test_evaluate_on_a_test_split_writes_a_ledger_row(tmp_path, monkeypatch, capsys):
+    from opted_trainer import evaluate, ledger
+    path = tmp_path / 'ledger.md'
+    monkeypatch.setenv('OPTED_LEDGER', str(path))
+    assert ledger.test_parts('gen:target:2+womd-v2:test:1+ngsim:val') == ['womd-v2:test:1']
+    assert evaluate.main(['--policy', 'log', '--scenes', 'womd-extra:val:1']) == 0
+    assert not path.exists()                     # val: no row
+    assert evaluate.main(['--policy', 'log', '--scenes', 'womd-v2:test:2']) == 0
+    lines = path.read_text().splitlines()
+    assert lines[0] == '# Held-out ledger' and len([x for x in lines if x.startswith('| 20')]) == 1
+    row = lines[-1].split(' | ')
+    assert 'womd-v2:test:2' in row[1] and row[2] == '-' and row[3] == '2'
+    out = capsys.readouterr().out
+    score = float(out.split('| log | ')[1].split(' |')[0])
+    assert row[4] == f'{score:.1f} %'
+    assert evaluate.main(['--policy', 'log', '--scenes', 'womd-v2:test:1']) == 0
+    assert len([x for x in path.read_text().splitlines() if x.startswith('| 20')]) == 2

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import pickle
+import zipfile
 
 import torch
 
@@ -23,8 +24,21 @@ def load_payload(path, fmt: str, noun: str) -> dict:
     (`noun` names the kind in the message, e.g. 'teacher')."""
     try:
         payload = torch.load(path, map_location='cpu', weights_only=True)
+    except FileNotFoundError as exc:
+        raise ValueError(f'{path}: no such {noun} checkpoint') from exc
     except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as exc:
-        raise ValueError(f'{path}: not a readable {noun} checkpoint: {exc}') from exc
+        # torch's own message runs over many lines of advice on weights_only: say it in one
+        if not zipfile.is_zipfile(path):
+            why = 'not a torch.save file: not a zip archive'
+        elif 'Weights only load failed' in str(exc):
+            detail = [line.strip() for line in str(exc).splitlines() if line.strip()]
+            why = ('holds Python objects that torch.load(weights_only=True) refuses: '
+                   + next((d for d in detail if 'WeightsUnpickler' in d or 'GLOBAL' in d),
+                          detail[-1]))
+        else:
+            why = next((line.strip() for line in str(exc).splitlines() if line.strip()),
+                       type(exc).__name__)
+        raise ValueError(f'{path}: not a readable {noun} checkpoint ({why})') from exc
     if not isinstance(payload, dict) or payload.get('format') != fmt:
         raise ValueError(f"{path}: not an OPTED {noun} checkpoint (field 'format')")
     return payload

@@ -72,21 +72,21 @@ def replay_report(sim: Simulator) -> ReplayReport:
 
 
 def main(argv=None) -> int:
-    """`scripts/opted log-replay`: both replays on the shipped WOMD scenes, with the exceptions."""
+    """`scripts/opted log-replay`: both replays on a scene set, with the exceptions."""
     import argparse
     import json
     from opted_sim.bank import pack_scenes
-    from opted_sim.scenes.sources import WOMD_DIR
-    from opted_sim.scenes.womd import load_womd_dir
+    from opted_sim.scenes.sources import load_scene_set
 
     parser = argparse.ArgumentParser(
         prog='opted log-replay',
         description='Replay every real ego-episode through the simulator: inverse-dynamics '
                     'actions (ADE to the log) and the log itself (collisions, off-road).')
-    parser.add_argument('--data', default=str(WOMD_DIR), help='WOMD scene folder')
+    parser.add_argument('--scenes', default='womd:all',
+                        help='scene set: a named set or your own files (docs/scenes.md)')
     parser.add_argument('--ade-threshold', type=float, default=0.5, help='m')
     args = parser.parse_args(argv)
-    bank = pack_scenes(load_womd_dir(args.data))
+    bank = pack_scenes(load_scene_set(args.scenes))
     report = replay_report(Simulator(bank, bank.num_scenes))
     summary = report.summary(args.ade_threshold)
     print(f"{summary['episodes']} ego-episodes")

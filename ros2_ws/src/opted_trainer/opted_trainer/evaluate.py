@@ -7,6 +7,7 @@ checkpoint: rendered camera -> waypoints -> MPC, the way it drives in the OPTED 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from collections import Counter
 from pathlib import Path
@@ -18,6 +19,7 @@ from opted_sim.bank import pack_scenes
 from opted_sim.closed_loop import drive, evaluate
 from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import EVENT_RULES, SimConfig
+from opted_trainer import ledger
 
 
 def policy_from_args(args):
@@ -88,11 +90,20 @@ def main(argv=None) -> int:
     config = metrics.MetricsConfig(corridor_m=args.corridor_m)
     result = evaluate(driven, config)
     result['wall_s'] = time.perf_counter() - start
+    rows = metrics.scene_rows(driven.batch, metrics.evaluate_scenes(driven.batch, config),
+                              bank.scene_ids, sim_config.dt)
+    outcomes = Counter(r['outcome'] for r in rows)
+    result['slow_rate'] = outcomes['slow'] / max(len(rows), 1)
     name = args.name or (Path(args.checkpoint).stem if args.checkpoint else args.policy)
     table = metrics.markdown_table({name: {k: {'mean': v} for k, v in result.items()
                                            if isinstance(v, (int, float))}})
     print(f'{len(scenes)} episodes of {args.scenes}')
     print(table)
+    print('outcomes: ' + ', '.join(f'{k} {outcomes[k]}' for k in
+                                   ('ok', 'slow', 'collision', 'off-road', 'corridor')))
+    if ledger.record(args.scenes, args.checkpoint, result, len(scenes), outcomes['slow'],
+                     argv=sys.argv[1:] if argv is None else ['evaluate', *argv]):
+        print(f'test split scored: a row was added to {ledger.ledger_path()}')
     if args.out:
         # <out>.json, appended: with_suffix would cut a name with a dot ('teacher-hr-0.1-...')
         metrics.write_json(Path(f'{args.out}.json'), {'policy': name, 'scenes': args.scenes,
@@ -102,12 +113,7 @@ def main(argv=None) -> int:
         metrics.write_text_atomic(Path(f'{args.out}.md'), table)
         print(f'wrote {args.out}.json and .md')
     if args.per_scene:
-        rows = metrics.scene_rows(driven.batch, metrics.evaluate_scenes(driven.batch, config),
-                                  bank.scene_ids, sim_config.dt)
         path = args.out.parent / f'{args.out.name}-scenes.csv'
         metrics.write_scene_csv(path, rows)
-        outcomes = Counter(r['outcome'] for r in rows)
-        print('per scene: ' + ', '.join(f'{k} {outcomes[k]}' for k in
-                                        ('ok', 'slow', 'collision', 'off-road', 'corridor'))
-              + f'; wrote {path}')
+        print(f'per scene: wrote {path}')
     return 0

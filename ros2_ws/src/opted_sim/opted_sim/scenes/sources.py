@@ -4,6 +4,7 @@ Named sets of the shipped data (fixed splits, splits.py; docs/scenes.md):
   womd:train | womd:test | womd:all     data/womd (42 WOMD files), the project's first split
   womd:fit | womd:val                   the two map-disjoint parts of womd:train
   womd-extra:train | val | test | all   data/womd-extra (36 more WOMD files, five JSON layouts)
+  womd-v2:train | val | test | all      all 78 real WOMD files, the split to choose and report on
   ngsim:train | val | test | all        data/ngsim-commonroad (65 CommonRoad NGSIM scenarios),
                                          split by overlap group
   <named set>:<count>                    `count` ego-episodes of it, evenly spaced over its
@@ -40,12 +41,17 @@ WOMD_DIR = Path(os.environ.get('OPTED_WOMD_DIR', REPO / 'data' / 'womd'))
 DATA_DIR = REPO / 'data'
 LOG = logging.getLogger('opted.scenes')
 
-# name -> (folder, the function listing its files of a split, the splits it has)
+# name -> (the function listing the paths of a split, the splits it has)
 NAMED_SETS = {
-    'womd': (lambda: WOMD_DIR, splits.womd_files, (*splits.SPLITS, 'all')),
-    'womd-extra': (lambda: DATA_DIR / 'womd-extra', splits.womd_extra_files,
+    'womd': (lambda split: [WOMD_DIR / n for n in splits.womd_files(WOMD_DIR, split)]
+             if split != 'all' else sorted(WOMD_DIR.glob('*.json.gz')), (*splits.SPLITS, 'all')),
+    'womd-extra': (lambda split: [DATA_DIR / 'womd-extra' / n for n in
+                                  splits.womd_extra_files(DATA_DIR / 'womd-extra', split)],
                    (*splits.THREE_WAY, 'all')),
-    'ngsim': (lambda: DATA_DIR / 'ngsim-commonroad', splits.ngsim_files,
+    'womd-v2': (lambda split: splits.womd_v2_files(WOMD_DIR, DATA_DIR / 'womd-extra', split),
+                (*splits.THREE_WAY, 'all')),
+    'ngsim': (lambda split: [DATA_DIR / 'ngsim-commonroad' / n for n in
+                             splits.ngsim_files(DATA_DIR / 'ngsim-commonroad', split)],
               (*splits.THREE_WAY, 'all')),
 }
 
@@ -92,17 +98,15 @@ def load_scene_set(spec: str, cache_dir: str | os.PathLike | None = None,
 
 
 def _named_set(part: str, fields: list[str], cache: SceneCache, skip_bad: bool) -> list[Scene]:
-    folder_of, files_of, allowed = NAMED_SETS[fields[0]]
+    paths_of, allowed = NAMED_SETS[fields[0]]
     if fields[1] not in allowed:
         raise ValueError(f"scene set '{part}': '{fields[0]}' has the splits "
                          f"{' | '.join(allowed)}, not '{fields[1]}'")
-    folder = folder_of()
-    names = files_of(folder, fields[1])
-    if not names:
-        raise SceneFormatError(f"scene set '{part}': no scene files in {folder}")
+    paths = paths_of(fields[1])
+    if not paths:
+        raise SceneFormatError(f"scene set '{part}': no scene files (is data/ complete?)")
     # a shipped file without an ego is known and documented (docs/scenes.md): said at debug level
-    episodes = _load_files([folder / n for n in names], None, cache, skip_bad, single=False,
-                           no_ego_level=logging.DEBUG)
+    episodes = _load_files(paths, None, cache, skip_bad, single=False, no_ego_level=logging.DEBUG)
     return _evenly_spaced(episodes, fields[2], part) if len(fields) == 3 else episodes
 
 

@@ -13,8 +13,17 @@ map. Scoring a fine-tune on its own training episodes favours whatever fits thos
 womd-extra and ngsim split three ways, train / val / test, by `three_way_split` of a key: the
 file name for WOMD (every ego-episode of one map in one split), the manifest's `overlap_group`
 for NGSIM (CommonRoad cut several scenarios from overlapping windows of one recording; a group
-never straddles two splits). The first byte of the key's sha256, modulo 10: below 3 test, below
-5 val, else train (nominally 30 / 20 / 50 %).
+never straddles two splits). The first byte of the key's sha256, modulo 10, below `test_tenths`
+is test, below `test_tenths + val_tenths` val, else train: NGSIM 3 + 2 (nominally 30 / 20 / 50 %);
+womd-extra 6 + 1 (20 / 8 / 8 of its 36 files), because its files are the only WOMD maps no
+teacher or student was ever trained, chosen or scored on, so the test split of all real WOMD
+(`womd-v2`) is made of them alone.
+
+womd-v2 splits all 78 real WOMD files: train = womd:train + womd-extra:train (36 files),
+val = womd:test + womd-extra:val (22; womd:test was used to choose teachers for many sessions,
+so it can measure nothing held out any more, but it still serves to choose), test =
+womd-extra:test (20). Choose on val; score a chosen artefact on test once (the ledger,
+results/heldout-ledger.md, records every look).
 """
 from __future__ import annotations
 
@@ -52,22 +61,33 @@ def womd_files(folder: str | Path, split: str) -> list[str]:
     return [n for n in names if womd_split(n) == split]
 
 
-def three_way_split(key: str) -> str:
+def three_way_split(key: str, test_tenths: int = 3, val_tenths: int = 2) -> str:
     """'train', 'val' or 'test' for a split key (a file name or an overlap group)."""
     byte = hashlib.sha256(key.encode()).digest()[0] % 10
-    return 'test' if byte < 3 else 'val' if byte < 5 else 'train'
+    return 'test' if byte < test_tenths else 'val' if byte < test_tenths + val_tenths else 'train'
 
 
-def _three_way_files(keys: dict[str, str], split: str) -> list[str]:
+def _three_way_files(keys: dict[str, str], split: str, test_tenths: int = 3,
+                     val_tenths: int = 2) -> list[str]:
     if split not in (*THREE_WAY, 'all'):
         raise ValueError(f"split must be one of {THREE_WAY} or 'all', got '{split}'")
     return sorted(name for name, key in keys.items()
-                  if split == 'all' or three_way_split(key) == split)
+                  if split == 'all' or three_way_split(key, test_tenths, val_tenths) == split)
 
 
 def womd_extra_files(folder: str | Path, split: str) -> list[str]:
     """Names of the `*.json.gz` files of data/womd-extra in `split`, by file name."""
-    return _three_way_files({p.name: p.name for p in Path(folder).glob('*.json.gz')}, split)
+    return _three_way_files({p.name: p.name for p in Path(folder).glob('*.json.gz')}, split,
+                            test_tenths=6, val_tenths=1)
+
+
+def womd_v2_files(womd_folder: str | Path, extra_folder: str | Path, split: str) -> list[Path]:
+    """Paths of the files of `split` of womd-v2 (module docstring) over both folders."""
+    if split not in (*THREE_WAY, 'all'):
+        raise ValueError(f"split must be one of {THREE_WAY} or 'all', got '{split}'")
+    old = {'train': ['train'], 'val': ['test'], 'test': [], 'all': ['train', 'test']}[split]
+    return ([Path(womd_folder) / n for part in old for n in womd_files(womd_folder, part)] +
+            [Path(extra_folder) / n for n in womd_extra_files(extra_folder, split)])
 
 
 def ngsim_files(folder: str | Path, split: str) -> list[str]:

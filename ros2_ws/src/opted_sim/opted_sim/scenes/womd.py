@@ -302,9 +302,16 @@ def _traffic_lights(reader: _Reader, tl_states: dict, road_ids, road_types, poly
 
 def load_womd_dir(folder: str | os.PathLike, config: WomdConfig = WomdConfig(),
                   names: list[str] | None = None) -> list[Scene]:
-    """Load every `*.json.gz` (or the given file names) of a folder, sorted by name."""
+    """Load every `*.json.gz` (or the given file names) of a folder, sorted by name; a file in
+    which no agent can be the ego adds no episode (said at debug level)."""
     folder = Path(folder)
     files = sorted(folder.glob('*.json.gz')) if names is None else [folder / n for n in names]
     if not files:
         raise SceneFormatError(f'{folder}: no *.json.gz scene files')
-    return [scene for f in files for scene in load_womd_file(f, config)]
+    scenes = []
+    for f in files:
+        try:
+            scenes += load_womd_file(f, config)
+        except NoEgoError as error:
+            LOG.debug('%s', error)
+    return scenes
