@@ -17,10 +17,13 @@ Mapping:
   lanelets -> CROSSWALK polygons;
 - a bound between two adjacent drivable lanelets -> one ROAD_LINE (dashed -> BROKEN, solid ->
   SOLID, solid_solid -> DOUBLE_SOLID, else UNKNOWN);
-- the boundary of the union of the drivable lanelets' polygons (gaps narrower than
-  2 x `edge_close_m` between neighbouring lanelets closed) -> ROAD_EDGE polylines (exterior and
-  interior rings; holes smaller than `min_hole_area_m2` are slivers between lanelets, dropped);
-- stop signs (R1-1 / 206 / STOP) -> STOP_SIGN points;
+- road edges (kerbs): the boundary of the union of the drivable lanelets' polygons (gaps
+  narrower than 2 x `edge_close_m` closed; exterior and interior rings, holes smaller than
+  `min_hole_area_m2` dropped as slivers), grown by `kerb_offset_m` (lanelet bounds are lane
+  markings; the gutter or shoulder beyond the outermost one is not mapped), without the stretches
+  across the start of lanelets that have no predecessor and the end of those that have no
+  successor: there the map stops, the road does not (recorded vehicles drive on past it);
+- stop signs (the STOP / STOP_4_WAY sign of any country) -> STOP_SIGN points;
 - traffic lights -> TrafficLights rows of the lanelets that reference them, waiting at the
   lanelet's stop line (its end where none); a lanelet referencing several directional lights
   (left arrow, straight-right, ...) takes the light of the direction of its successor
@@ -31,10 +34,26 @@ Mapping:
   along the heading (or (vx, vy) where a state records velocityY); static obstacles -> agents
   valid at every step with zero velocity.
 
+Lane width: the scene model has none, and the simulator's 'lanes' off-road rule takes one half
+width for every lane (`SimConfig.lane_half_width_m`, 1.75 m); NGSIM's lanelets are 3.2-3.9 m wide
+on US-101, 2.9-5.4 m at Lankershim and 2.5-4.3 m at Peachtree (5th-95th percentiles; medians 3.5,
+3.2, 3.0 m). Under that rule every lane counts as 3.5 m wide; wherever it does not contain the
+ego, off-road is decided by the road edges, which follow the lanelets' own outline (plus
+`kerb_offset_m`), so no lanelet width is lost.
+
+Trajectories are loaded as recorded (`smooth_window_steps` 0). NGSIM's tracks are noisy: the
+acceleration their positions imply exceeds 4 m/s^2 on 8 % (US-101, Lankershim) to 19 %
+(Peachtree) of the steps, and some steps jump sideways by 5-20 cm against the recorded heading.
+Replaying the recorded poses is unaffected, but the inverse-dynamics log policy
+(`dynamics.inverse_actions`) answers with saturated accelerations and steering swings: where it
+fails and the log replay does not, its box is mostly 10-40 degrees off the logged heading, into
+neighbours and over kerbs. A Savitzky-Golay window (`smooth_window_steps`, e.g. 9) removes part
+of that, at the price of positions no longer equal to the file's.
+
 One Scene per ego-episode: every vehicle whose longest contiguous run of states spans at least
 `min_ego_duration_s` and whose box centre ends at least `min_ego_travel_m` from where it started;
-the episode is cropped in time to that run (its first step is the ego's first state) and keeps
-the other agents that have a state within it.
+the episode is cropped in time to that run (its first step is the ego's first state); every
+obstacle of the file is an agent of every episode, valid where it has a state in the window.
 """
 from __future__ import annotations
 
@@ -78,7 +97,7 @@ _LIGHT_STATES = {'red': LightState.STOP, 'redYellow': LightState.STOP,
 _LIGHT_COVERS = {'right': {'right'}, 'straight': {'straight'}, 'left': {'left'},
                  'leftStraight': {'left', 'straight'}, 'straightRight': {'straight', 'right'},
                  'leftRight': {'left', 'right'}, 'all': {'left', 'straight', 'right'}}
-_STOP_SIGNS = {'R1-1', 'R1-3', '206', 'STOP', 'STOP_4_WAY'}
+_STOP_SIGNS = {'STOP', 'STOP_4_WAY'}       # member names in every country's sign-ID enum
 
 
 @dataclass(frozen=True)
@@ -90,12 +109,36 @@ class CommonRoadConfig:
     edge_close_m: float = field(default=0.25, metadata={
         'doc': 'm, gaps narrower than twice this between drivable lanelets are closed before the '
                'road edge is traced (bounds of neighbouring lanelets rarely meet exactly)'})
+    kerb_offset_m: float = field(default=0.5, metadata={
+        'doc': 'm, the road edge (kerb) is traced this far outside the drivable lanelets: '
+               'lanelet bounds are lane markings, and the gutter or shoulder beyond the outer '
+               'marking is not mapped'})
+    open_end_tolerance_m: float = field(default=0.15, metadata={
+        'doc': 'm, a stretch of the drivable surface boundary this close to the start (end) of '
+               'a lanelet without predecessor (successor) is where the map stops, not a kerb: '
+               'no road edge there'})
     min_hole_area_m2: float = field(default=2.0, metadata={
         'doc': 'm^2, holes in the drivable surface smaller than this are slivers between '
                'lanelets, not islands: no road edge'})
+    smooth_window_steps: int = field(default=0, metadata={
+        'doc': 'steps; 0: every obstacle state as recorded. An odd window >= 5: a quadratic '
+               'Savitzky-Golay filter over each obstacle track (box centre, unwrapped heading, '
+               'velocity) before the episodes are cut, against the tracking noise of NGSIM '
+               '(see the module doc)'})
     turn_angle_rad: float = field(default=0.5, metadata={
         'doc': 'rad, heading change over a successor lanelet that makes it a left / right turn '
                '(for lights that control one direction; where the intersection does not say)'})
+
+    def __post_init__(self):
+        w = self.smooth_window_steps
+        if w != 0 and (int(w) != w or w < 5 or w % 2 == 0):
+            raise ValueError(f'CommonRoadConfig.smooth_window_steps must be 0 or an odd number '
+                             f'>= 5, got {w}')
+        for name in ('min_ego_duration_s', 'min_ego_travel_m', 'edge_close_m', 'kerb_offset_m',
+                     'open_end_tolerance_m', 'min_hole_area_m2'):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f'CommonRoadConfig.{name} must be >= 0, got '
+                                 f'{getattr(self, name)}')
 
 
 # --------------------------------------------------------------------------------------------
@@ -341,8 +384,12 @@ def _checked_document(path: str):
     check.attribute(root, 'benchmarkID', 'commonRoad')
     _check_lanelets(check, root)
     _check_obstacles(check, root, version, dt)
-    for node in root.findall('planningProblem'):
+    # Unused here, and where malformed they would stop the reader: planning problems (their ego
+    # has no trajectory) and the location (GPS, weather).
+    for node in root.findall('planningProblem') + root.findall('location'):
         root.remove(node)
+    if version == '2020a' and root.find('scenarioTags') is None:
+        ElementTree.SubElement(root, 'scenarioTags')       # the 2020a reader expects one
     if version in _CONVERTED_VERSIONS:
         root.set('commonRoadVersion', '2018b')
     if root.get('commonRoadVersion') == '2018b' and root.get('tags') is None:
@@ -405,27 +452,59 @@ def _lanelet_polygon(lanelet):
     return polygon
 
 
-def _road_edges(lanelets, config: CommonRoadConfig) -> list[np.ndarray]:
-    """Exterior and interior rings of the union of the lanelets' polygons, as closed polylines."""
+def _open_ends(lanelets):
+    """Shapely lines across the start of every lanelet without a predecessor and the end of
+    every lanelet without a successor (among `lanelets`): where the map stops, not a kerb."""
     import shapely
-    from shapely.ops import unary_union
+    ids = {la.lanelet_id for la in lanelets}
+    caps = []
+    for la in lanelets:
+        if not any(p in ids for p in la.predecessor):
+            caps.append(shapely.LineString([la.right_vertices[0], la.left_vertices[0]]))
+        if not any(s in ids for s in la.successor):
+            caps.append(shapely.LineString([la.left_vertices[-1], la.right_vertices[-1]]))
+    return caps
+
+
+def _road_edges(lanelets, config: CommonRoadConfig) -> list[np.ndarray]:
+    """The kerbs of the drivable surface: the boundary (exterior and interior rings) of the union
+    of the lanelets' polygons, closed over gaps narrower than 2 x edge_close_m and grown by
+    kerb_offset_m, less its stretches across the open ends of the road network (the map's
+    extent, not a kerb), as polylines."""
+    import shapely
+    from shapely.ops import linemerge, unary_union
     if not lanelets:
         return []
-    eps = config.edge_close_m
+    eps, grow = config.edge_close_m, config.kerb_offset_m
     polygons = [_lanelet_polygon(la) for la in lanelets]
-    union = unary_union([p.buffer(eps, join_style='mitre') if eps > 0 else p for p in polygons])
-    if eps > 0:
-        union = union.buffer(-eps, join_style='mitre')
-    union = union.simplify(0.01)
+    surface = unary_union([p.buffer(eps, join_style='mitre') if eps > 0 else p
+                           for p in polygons])
+    if eps - grow != 0:
+        surface = surface.buffer(grow - eps, join_style='mitre')
+    surface = surface.simplify(0.01)
     rings = []
-    for part in getattr(union, 'geoms', [union]):
+    for part in getattr(surface, 'geoms', [surface]):
         if not isinstance(part, shapely.Polygon) or part.is_empty:
             continue
-        rings.append(np.asarray(part.exterior.coords, np.float64))
-        for hole in part.interiors:
-            if shapely.Polygon(hole).area >= config.min_hole_area_m2:
-                rings.append(np.asarray(hole.coords, np.float64))
-    return rings
+        rings.append(part.exterior)
+        rings += [hole for hole in part.interiors
+                  if shapely.Polygon(hole).area >= config.min_hole_area_m2]
+    caps = _open_ends(lanelets)
+    zone = (unary_union(caps).buffer(config.open_end_tolerance_m + eps + grow) if caps
+            else None)
+    edges = []
+    for ring in rings:
+        line = shapely.LineString(ring.coords)
+        if zone is not None:
+            line = line.difference(zone)
+            if line.is_empty:
+                continue
+            if isinstance(line, shapely.MultiLineString):
+                line = linemerge(line)
+        for piece in getattr(line, 'geoms', [line]):
+            if isinstance(piece, shapely.LineString) and len(piece.coords) >= 2:
+                edges.append(np.asarray(piece.coords, np.float64))
+    return edges
 
 
 def _lanelet_direction(lanelet, network, incoming_turns: dict[int, str],
@@ -525,8 +604,7 @@ def _stop_sign_points(network, origin: np.ndarray) -> list[np.ndarray]:
             referenced.setdefault(sid, lanelet.lanelet_id)
     for sign in network.traffic_signs:
         elements = sign.traffic_sign_elements or []
-        if not any(_value(e.traffic_sign_element_id) in _STOP_SIGNS
-                   or getattr(e.traffic_sign_element_id, 'name', '') in _STOP_SIGNS
+        if not any(getattr(e.traffic_sign_element_id, 'name', '') in _STOP_SIGNS
                    for e in elements):
             continue
         if sign.position is not None:
@@ -686,6 +764,21 @@ def _agents(path: str, scenario):
     return xy, yaw, vel, valid, size, types, ids, moving, t_lo
 
 
+def _smooth_tracks(xy, yaw, vel, valid, moving, window: int):
+    """Savitzky-Golay (quadratic) filter over every contiguous run of each moving track, in
+    place; runs shorter than the window stay as recorded."""
+    from scipy.signal import savgol_filter
+    for i in np.nonzero(moving)[0]:
+        edges = np.diff(np.r_[0, valid[i].astype(np.int8), 0])
+        for lo, hi in zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]):
+            if hi - lo < window:
+                continue
+            run = slice(lo, hi)
+            xy[i, run] = savgol_filter(xy[i, run], window, 2, axis=0)
+            vel[i, run] = savgol_filter(vel[i, run], window, 2, axis=0)
+            yaw[i, run] = savgol_filter(np.unwrap(yaw[i, run]), window, 2)
+
+
 def _longest_run(valid_row: np.ndarray) -> tuple[int, int]:
     """(first, last) step of the longest run of True (first of the longest on ties)."""
     padded = np.r_[False, valid_row, False].astype(np.int8)
@@ -720,6 +813,8 @@ def load_commonroad_file(path: str | os.PathLike,
     source = _source_name(root, benchmark_id)
     scenario = _open(path, root)
     xy, yaw, vel, valid, size, types, ids, moving, t_lo = _agents(path, scenario)
+    if config.smooth_window_steps:
+        _smooth_tracks(xy, yaw, vel, valid, moving, int(config.smooth_window_steps))
     origin = np.round(xy[valid].mean(axis=0))
     yaw = np.pi - np.mod(np.pi - yaw, 2.0 * np.pi)
     xy = np.where(valid[..., None], xy - origin, 0.0)
@@ -741,13 +836,11 @@ def load_commonroad_file(path: str | os.PathLike,
         if np.linalg.norm(xy[e, last] - xy[e, first]) < config.min_ego_travel_m:
             continue
         window = slice(first, last + 1)
-        keep = np.nonzero(valid[:, window].any(axis=1))[0]
         agents = AgentLogs(
-            xy=xy[keep, window].astype(np.float32), yaw=yaw[keep, window].astype(np.float32),
-            velocity=vel[keep, window].astype(np.float32), valid=valid[keep, window].copy(),
-            length=size[keep, 0].astype(np.float32), width=size[keep, 1].astype(np.float32),
-            height=np.zeros(len(keep), np.float32), types=types[keep].copy(),
-            ids=ids[keep].copy())
+            xy=xy[:, window].astype(np.float32), yaw=yaw[:, window].astype(np.float32),
+            velocity=vel[:, window].astype(np.float32), valid=valid[:, window].copy(),
+            length=size[:, 0].astype(np.float32), width=size[:, 1].astype(np.float32),
+            height=np.zeros(len(ids), np.float32), types=types.copy(), ids=ids.copy())
         if light_lanes:
             lights = TrafficLights(np.array(light_lanes, np.int64),
                                    np.stack(light_rows)[:, window].copy(),
@@ -756,7 +849,7 @@ def load_commonroad_file(path: str | os.PathLike,
             lights = TrafficLights.none(last + 1 - first)
         scene = Scene(scene_id=f'{name}#{ids[e]}', source=source, origin=origin.copy(),
                       roads=graph, agents=agents, lights=lights,
-                      ego_index=int(np.searchsorted(keep, e)), dt=dt)
+                      ego_index=int(e), dt=dt)
         scenes.append(scene.validate(path))
     if not scenes:
         raise NoEgoError(
