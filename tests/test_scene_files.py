@@ -289,6 +289,7 @@ def test_evaluate_on_a_test_split_writes_a_ledger_row(tmp_path, monkeypatch, cap
     path = tmp_path / 'ledger.md'
     monkeypatch.setenv('OPTED_LEDGER', str(path))
     assert ledger.test_parts('gen:target:2+womd-v2:test:1+ngsim:val') == ['womd-v2:test:1']
+    assert ledger.test_parts('womd:fit+ngsim:all') == ['ngsim:all']
     assert evaluate.main(['--policy', 'log', '--scenes', 'womd-extra:val:1']) == 0
     assert not path.exists()                     # val: no row
     assert evaluate.main(['--policy', 'log', '--scenes', 'womd-v2:test:2']) == 0

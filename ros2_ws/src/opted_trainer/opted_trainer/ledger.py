@@ -1,7 +1,7 @@
 """The held-out ledger: every look at a test split, on record (`results/heldout-ledger.md`).
 
 `scripts/opted evaluate` appends one row whenever its scene set includes a test split (a named
-set's `test` part, e.g. `womd-v2:test`, `ngsim:test`, `womd:test`): the UTC date, the command,
+set's `test` or `all` part, e.g. `womd-v2:test`, `ngsim:all`, `womd:test`): the UTC date, the command,
 the sha256 of the checkpoint scored, and the figures. A shipped checkpoint is scored on test
 once, after it was chosen on val, and the row shows that it was. The file is rewritten
 atomically (read, append, replace), so a crash leaves the previous ledger whole.
@@ -29,12 +29,13 @@ def ledger_path() -> Path:
 
 
 def test_parts(spec: str) -> list[str]:
-    """The parts of a scene set spec that are a named set's test split."""
+    """The parts of a scene set spec that hold a named set's test split: `<set>:test` and
+    `<set>:all` (which contains it; `womd:all` too)."""
     from opted_sim.scenes.sources import NAMED_SETS
     parts = []
     for part in spec.split('+'):
         fields = part.strip().split(':')
-        if fields[0] in NAMED_SETS and len(fields) in (2, 3) and fields[1] == 'test':
+        if fields[0] in NAMED_SETS and len(fields) in (2, 3) and fields[1] in ('test', 'all'):
             parts.append(part.strip())
     return parts
 
