@@ -117,9 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     except USER_ERRORS as error:
         if debug:
             raise
-        command = next((a for a in argv if a in COMMANDS), '')
-        print(f'opted {command}: error: {error} (--debug shows the traceback)'.replace(
-            'opted : ', 'opted: '), file=sys.stderr)
+        prog = ' '.join(['opted', *[a for a in argv[:1] if a in COMMANDS]])
+        print(f'{prog}: error: {error} (--debug shows the traceback)', file=sys.stderr)
         return 2
 
 

@@ -8,7 +8,6 @@ atomically (read, append, replace), so a crash leaves the previous ledger whole.
 """
 from __future__ import annotations
 
-import hashlib
 import os
 import shlex
 import sys
@@ -17,6 +16,7 @@ from pathlib import Path
 
 from opted_sim.atomic import write_text_atomic
 from opted_sim.paths import repo_root
+from opted_sim.scenes.files import file_digest
 
 HEADER = ('# Held-out ledger\n\nOne row per `scripts/opted evaluate` on a set that includes a test '
           'split (written by the command itself; opted_trainer/ledger.py).\n\n'
@@ -41,13 +41,8 @@ def test_parts(spec: str) -> list[str]:
 
 
 def sha256_of(path: str | os.PathLike | None) -> str:
-    if not path:
-        return '-'
-    digest = hashlib.sha256()
-    with open(path, 'rb') as f:
-        for block in iter(lambda: f.read(1 << 20), b''):
-            digest.update(block)
-    return digest.hexdigest()[:16]
+    """The first 16 hex digits of a checkpoint's sha256, '-' where none was scored."""
+    return file_digest(path)[:16] if path else '-'
 
 
 def record(spec: str, checkpoint: str | None, metrics: dict, episodes: int,

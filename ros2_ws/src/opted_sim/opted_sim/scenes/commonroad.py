@@ -68,14 +68,10 @@ from xml.etree import ElementTree
 
 import numpy as np
 
-from opted_sim.scenes import model as _model
 from opted_sim.scenes.model import (
-    AgentLogs, AgentType, LightState, LineStyle, RoadGraph, RoadType, Scene, SceneFormatError,
-    TrafficLights,
+    AgentLogs, AgentType, LightState, LineStyle, NoEgoError, RoadGraph, RoadType, Scene,
+    SceneFormatError, TrafficLights,
 )
-
-# A file without a suitable ego (the model's NoEgoError where it exists).
-NoEgoError = getattr(_model, 'NoEgoError', SceneFormatError)
 
 LOG = logging.getLogger('opted.scenes')
 SIM_DT = 0.1
@@ -859,14 +855,3 @@ def load_commonroad_file(path: str | os.PathLike,
     LOG.debug('%s: CommonRoad %s, %d lanelets, %d obstacles, %d ego-episodes', path, version,
               len(network.lanelets), len(ids), len(scenes))
     return scenes
-
-
-def load_commonroad_dir(folder: str | os.PathLike, config: CommonRoadConfig = CommonRoadConfig(),
-                        names: list[str] | None = None) -> list[Scene]:
-    """Load every `*.xml` / `*.xml.gz` (or the given file names) of a folder, sorted by name."""
-    folder = Path(folder)
-    files = (sorted(p for p in folder.iterdir() if p.name.endswith(('.xml', '.xml.gz')))
-             if names is None else [folder / n for n in names])
-    if not files:
-        raise SceneFormatError(f'{folder}: no *.xml / *.xml.gz CommonRoad files')
-    return [scene for f in files for scene in load_commonroad_file(f, config)]
