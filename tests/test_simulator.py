@@ -343,3 +343,39 @@ def test_the_numba_cache_folder_follows_every_jitted_source(tmp_path):
     assert source_digest(tmp_path) == first
     (package / 'kernels.py').write_text('import numba\nSCALE = 2.0\n')
     assert source_digest(tmp_path) != first
+
+
+def test_route_tokens_are_the_logged_route_ahead_in_the_ego_frame_masked_past_its_end():
+    """SimConfig.route_tokens: hand case on the straight log along +x from 0 to 90 m. The ego's
+    box centre at (80, 1) projects to 80 m along the route; tokens every 4 m from there (80, 84,
+    88; 92 lies past the route's end, so it and the rest are masked), in the frame of the rear
+    axle; turned to face +y the same points appear on the ego's right, pointing right. The map's
+    slots hold what a simulator without route tokens holds."""
+    from opted_sim.kernels import LENGTH_SCALE, POS_SCALE, ROUTE_TOKEN_TYPE
+    config = SimConfig(max_roads=16, route_tokens=5, route_spacing_m=4.0)
+    sim = Simulator(pack_scenes([scene_with([])], config.bank_config()), 1, config)
+    assert sim.obs.roads.shape == (1, 21, 7)
+    off = PARAMS.rear_axle_offset
+    place(sim, 80.0, 1.0)
+    route = slice(16, 21)
+    np.testing.assert_array_equal(sim.obs.road_mask[0, route], [True, True, True, False, False])
+    np.testing.assert_array_equal(sim.obs.road_type[0, route], [ROUTE_TOKEN_TYPE] * 3 + [0, 0])
+    tokens = sim.obs.roads[0, route]
+    np.testing.assert_allclose(tokens[:3, 0] * POS_SCALE, [off, off + 4.0, off + 8.0], atol=1e-4)
+    np.testing.assert_allclose(tokens[:3, 1] * POS_SCALE, -1.0, atol=1e-4)
+    np.testing.assert_allclose(tokens[:3, 2] * LENGTH_SCALE, 2.0, atol=1e-6)
+    np.testing.assert_allclose(tokens[:3, 3:5], [[1.0, 0.0]] * 3, atol=1e-6)
+    np.testing.assert_array_equal(tokens[3:], 0.0)
+
+    place(sim, 80.0, 1.0, yaw=np.pi / 2)
+    tokens = sim.obs.roads[0, route]
+    np.testing.assert_allclose(tokens[:3, 0] * POS_SCALE, off - 1.0, atol=1e-4)
+    np.testing.assert_allclose(tokens[:3, 1] * POS_SCALE, [0.0, -4.0, -8.0], atol=1e-4)
+    np.testing.assert_allclose(tokens[:3, 3:5], [[0.0, -1.0]] * 3, atol=1e-6)
+
+    plain_config = SimConfig(max_roads=16)
+    plain = Simulator(pack_scenes([scene_with([])], plain_config.bank_config()), 1, plain_config)
+    place(plain, 80.0, 1.0, yaw=np.pi / 2)
+    np.testing.assert_array_equal(sim.obs.roads[0, :16], plain.obs.roads[0])
+    np.testing.assert_array_equal(sim.obs.road_mask[0, :16], plain.obs.road_mask[0])
+    np.testing.assert_array_equal(sim.obs.ego, plain.obs.ego)

@@ -907,3 +907,39 @@ def test_an_ensemble_teacher_acts_as_its_members_average_and_labels_through_lamb
     with pytest.raises(ValueError, match='PPO trains one teacher'):
         PPOTrainer(sim, DenseRouteReward(), PPOConfig(num_envs=bank.num_scenes),
                    dataclasses.replace(ensemble.config))
+
+
+def test_a_teacher_saved_before_route_tokens_loads_blind_to_them_and_records_the_setting(tmp_path):
+    """A checkpoint whose road encoder knows 8 road-token types (before the route token) loads
+    with a zero input column for the route type: on observations without route tokens it is the
+    function it was. A run's `sim_config` records route_tokens and route_spacing_m, and
+    `teacher_sim_config` gives them back, so Lambda and evaluate observe what it trained on."""
+    from opted_teacher.lambda_labeller import recorded_sim_config, teacher_sim_config
+    from opted_teacher.policy import save_teacher
+    model = _randomised(build_teacher(TeacherConfig(width=16, heads=2)), 4, 0.3).eval()
+    old = {k: (v[:, :-1] if k == 'road_enc.0.weight' else v) for k, v in model.state_dict().items()}
+    with torch.no_grad():
+        model.road_enc[0].weight[:, -1] = 0.0
+    config = SimConfig(max_agents=8, max_roads=16, route_tokens=6, route_spacing_m=5.0)
+    path = tmp_path / 'old.pt'
+    save_teacher(path, model, {'sim_config': recorded_sim_config(config)})
+    payload = torch.load(path, weights_only=True)
+    payload['state_dict'] = old
+    torch.save(payload, path)
+    loaded, payload = load_teacher(path)
+    assert loaded.road_enc[0].weight.shape[1] == model.road_enc[0].weight.shape[1]
+    assert torch.all(loaded.road_enc[0].weight[:, -1] == 0)
+    got = teacher_sim_config(payload)
+    assert (got.route_tokens, got.route_spacing_m) == (6, 5.0)
+
+    bank = pack_scenes(load_womd_file(DATA / 'tfrecord-00004-of-01000_157.json.gz'))
+    plain = Simulator(bank, bank.num_scenes, SimConfig(max_agents=8, max_roads=16))
+    plain.reset(np.arange(bank.num_scenes))
+    with torch.no_grad():
+        want = model(obs_to_torch(plain.obs), None, 'reference')[0]
+        np.testing.assert_allclose(loaded(obs_to_torch(plain.obs), None, 'reference')[0], want,
+                                   atol=1e-6)
+        routed = Simulator(bank, bank.num_scenes, got)
+        routed.reset(np.arange(bank.num_scenes))
+        # The route tokens are real road tokens to it (type 8): a trained teacher can read them.
+        assert routed.obs.road_mask[:, 16:].any()

@@ -21,12 +21,12 @@ from opted_sim.simulator import SimConfig, Simulator
 
 
 def single_observation_space(config: SimConfig) -> gym.spaces.Dict:
-    m, r = config.max_agents, config.max_roads
+    m, r = config.max_agents, config.road_slots
     box = lambda *shape: gym.spaces.Box(-np.inf, np.inf, shape, np.float32)  # noqa: E731
     return gym.spaces.Dict({
         'ego': box(K.EGO_FEATURES), 'agents': box(m, K.AGENT_FEATURES),
         'agent_mask': gym.spaces.MultiBinary(m), 'roads': box(r, K.ROAD_FEATURES),
-        'road_type': gym.spaces.Box(0, 7, (r,), np.int8), 'road_mask': gym.spaces.MultiBinary(r)})
+        'road_type': gym.spaces.Box(0, K.ROUTE_TOKEN_TYPE, (r,), np.int8), 'road_mask': gym.spaces.MultiBinary(r)})
 
 
 class DrivingVectorEnv(gym.vector.VectorEnv):

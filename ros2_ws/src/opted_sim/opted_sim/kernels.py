@@ -26,6 +26,9 @@ G_MID_X, G_MID_Y, G_DIR_X, G_DIR_Y, G_HALF, G_TYPE, G_LIGHT = range(7)
 EGO_FEATURES = 9
 AGENT_FEATURES = 7
 ROAD_FEATURES = 7
+# The road-token type of a route token (SimConfig.route_tokens): the logged route ahead, written
+# after the map's segments in the road slots. Not a map feature: RoadType's values are 1..7.
+ROUTE_TOKEN_TYPE = 8
 
 # Observation normalisation (positions, speeds, sizes): values of order one for typical scenes.
 POS_SCALE = 50.0
@@ -359,3 +362,42 @@ def write_observation(ego_obs, agent_obs, agent_mask, road_obs, road_type, road_
         road_mask[m] = False
         road_type[m] = 0
         road_obs[m, :] = 0.0
+
+
+@numba.njit(cache=True)
+def write_route_tokens(road_obs, road_type, road_mask, route_xy, route_s, route_len, scene,
+                       s_now, rx, ry, yaw, spacing):
+    """The logged route ahead as road tokens (type ROUTE_TOKEN_TYPE), written in place into the
+    slots given: token k is the route point `k * spacing` m along the route beyond `s_now` (the
+    arc length of the ego's projection on it), in the ego frame at the rear axle (rx, ry, yaw),
+    with the route's direction there and half-length spacing / 2. Tokens past the route's end
+    are masked (and zero), so a route that ends ahead shows where it ends."""
+    n = route_len[scene]
+    total = route_s[scene, n - 1]
+    c, s = np.cos(yaw), np.sin(yaw)
+    k_seg = 0
+    for k in range(road_obs.shape[0]):
+        at = s_now + k * spacing
+        if n < 2 or at > total + 1e-9:
+            road_obs[k, :] = 0.0
+            road_type[k] = 0
+            road_mask[k] = False
+            continue
+        while k_seg < n - 2 and route_s[scene, k_seg + 1] < at:
+            k_seg += 1
+        a0, a1 = route_s[scene, k_seg], route_s[scene, k_seg + 1]
+        u = (at - a0) / (a1 - a0) if a1 - a0 > 1e-9 else 0.0
+        ax, ay = route_xy[scene, k_seg, 0], route_xy[scene, k_seg, 1]
+        dx, dy = route_xy[scene, k_seg + 1, 0] - ax, route_xy[scene, k_seg + 1, 1] - ay
+        norm = np.sqrt(dx * dx + dy * dy)
+        ux, uy = (dx / norm, dy / norm) if norm > 1e-9 else (np.cos(yaw), np.sin(yaw))
+        px, py = ax + u * dx - rx, ay + u * dy - ry
+        road_obs[k, 0] = (c * px + s * py) / POS_SCALE
+        road_obs[k, 1] = (-s * px + c * py) / POS_SCALE
+        road_obs[k, 2] = 0.5 * spacing / LENGTH_SCALE
+        road_obs[k, 3] = c * ux + s * uy
+        road_obs[k, 4] = -s * ux + c * uy
+        road_obs[k, 5] = 0.0
+        road_obs[k, 6] = 0.0
+        road_type[k] = ROUTE_TOKEN_TYPE
+        road_mask[k] = True

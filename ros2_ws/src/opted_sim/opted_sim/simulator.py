@@ -82,6 +82,12 @@ class SimConfig:
     view_origin_m: float = field(default=1.9, metadata={
         'doc': 'm, where the view angle is measured from, ahead of the rear axle (the front '
                "camera's CameraSpec.x_m)"})
+    route_tokens: int = field(default=0, metadata={
+        'doc': 'route points observed as road tokens after the map segments (privileged: the '
+               "logged route ahead, every route_spacing_m m from the ego's projection on it, in "
+               "the ego frame, masked past the route's end); 0: none, the goal point alone"})
+    route_spacing_m: float = field(default=4.0, metadata={
+        'doc': 'm, arc length between route tokens'})
     warmup_steps: int = field(default=0, metadata={
         'doc': 'steps after reset during which the ego follows its log (AlpaSim: 17)'})
     route_window: int = field(default=8, metadata={
@@ -94,9 +100,17 @@ class SimConfig:
         if self.offroad_rule not in self.OFFROAD_RULES:
             raise ValueError(f'SimConfig.offroad_rule must be one of {self.OFFROAD_RULES}, got '
                              f"'{self.offroad_rule}'")
+        if self.route_tokens < 0 or self.route_spacing_m <= 0.0:
+            raise ValueError(f'SimConfig.route_tokens must be >= 0 and route_spacing_m > 0, got '
+                             f'{self.route_tokens} and {self.route_spacing_m}')
         if not 0.0 < self.view_fov_deg <= 360.0:
             raise ValueError(f'SimConfig.view_fov_deg must lie in (0, 360], got '
                              f'{self.view_fov_deg}')
+
+    @property
+    def road_slots(self) -> int:
+        """Road tokens of the observation: max_roads map segments, then route_tokens."""
+        return self.max_roads + self.route_tokens
 
     def with_events(self, rules: str) -> 'SimConfig':
         """This config with the collision and off-road rules of one of the simulators whose
@@ -208,7 +222,7 @@ class Simulator:
             route_k=np.zeros(num_envs, np.int64), rc=np.zeros(num_envs),
             goal_step=np.zeros(num_envs, np.int64), goal_hit=np.zeros(num_envs, bool))
         self.measurements = Measurements.empty(num_envs)
-        self.obs = Observation.empty(num_envs, config.max_agents, config.max_roads)
+        self.obs = Observation.empty(num_envs, config.max_agents, config.road_slots)
         self.resample_steps = max(1, int(round(config.goal_resample_s / config.dt)))
         self.long_scene = bank.num_steps * config.dt > config.long_scene_s + 1e-9
 
@@ -304,7 +318,8 @@ class Simulator:
         child = self._sibling(len(rows))
         child.state = self.state.take(rows)
         child.measurements = Measurements.empty(child.num_envs)
-        child.obs = Observation.empty(child.num_envs, self.config.max_agents, self.config.max_roads)
+        child.obs = Observation.empty(child.num_envs, self.config.max_agents,
+                                      self.config.road_slots)
         _refresh_kernel(np.arange(child.num_envs), False, False, *child._args())
         return child
 
@@ -364,7 +379,7 @@ class Simulator:
                 c.warmup_steps, c.agent_radius_m, c.route_window, c.goal_beyond_end_m,
                 c.goal_observation == 'command', _COMMAND.ahead_m, _COMMAND.turn_rad,
                 math.cos(math.radians(c.view_fov_deg / 2)), c.view_origin_m,
-                c.offroad_rule == 'lanes')
+                c.offroad_rule == 'lanes', c.route_tokens, c.route_spacing_m)
 
 
 @numba.njit(cache=True)
@@ -393,7 +408,7 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scr
                      agent_scale, collision_radius, lane_half_width, route_max_distance,
                      goal_radius, resample_steps, warmup_steps, agent_radius, route_window,
                      goal_beyond, observe_command, command_ahead, command_turn, view_cos, view_x,
-                     lanes_contain):
+                     lanes_contain, route_tokens, route_spacing):
     sc, t = scene[i], tt[i]
     j_ego = ego_agent[sc]
     x, y, yaw = ego[i, 0], ego[i, 1], ego[i, 2]
@@ -449,12 +464,16 @@ def _measure_observe(i, full_search, reset_rc, polys, segs, segd, scratch_d, scr
                                                command_ahead, command_turn)
         gx, gy = x + command_ahead * np.cos(yaw + turn), y + command_ahead * np.sin(yaw + turn)
 
-    K.write_observation(o_ego[i], o_agents[i], o_agent_mask[i], o_roads[i], o_road_type[i],
-                        o_road_mask[i], segs, count, seg_feat, light_states, agent_frame,
-                        agent_offset[sc], agent_offset[sc + 1], j_ego, t, x, y, yaw, ego[i, 3],
-                        ego[i, 4], ego[i, 5], length, width, gx, gy, m_collision[i] != K.NONE,
-                        m_offroad[i], max_steer, agent_radius, scratch_d, scratch_j, view_cos,
-                        view_x)
+    r = o_roads.shape[1] - route_tokens
+    K.write_observation(o_ego[i], o_agents[i], o_agent_mask[i], o_roads[i, :r],
+                        o_road_type[i, :r], o_road_mask[i, :r], segs, count, seg_feat,
+                        light_states, agent_frame, agent_offset[sc], agent_offset[sc + 1], j_ego,
+                        t, x, y, yaw, ego[i, 3], ego[i, 4], ego[i, 5], length, width, gx, gy,
+                        m_collision[i] != K.NONE, m_offroad[i], max_steer, agent_radius,
+                        scratch_d, scratch_j, view_cos, view_x)
+    if route_tokens > 0:
+        K.write_route_tokens(o_roads[i, r:], o_road_type[i, r:], o_road_mask[i, r:], route_xy,
+                             route_s, route_len, sc, s, x, y, yaw, route_spacing)
 
 
 def _scratch(args):
@@ -486,7 +505,7 @@ def _step_kernel(actions, polys, segs, segd, scratch_d, scratch_j, *args):
      dt, wheelbase, min_a, max_a, max_steer, max_v, rear_offset, ego_shrink, agent_scale,
      collision_radius, lane_half_width, route_max_distance, goal_radius, resample_steps,
      warmup_steps, agent_radius, route_window, goal_beyond, observe_command, command_ahead,
-     command_turn, view_cos, view_x, lanes_contain) = args
+     command_turn, view_cos, view_x, lanes_contain, route_tokens, route_spacing) = args
     nxt = np.zeros(6)
     for i in range(actions.shape[0]):
         sc, t = scene[i], tt[i]

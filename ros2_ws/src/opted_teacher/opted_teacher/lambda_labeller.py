@@ -256,7 +256,8 @@ class TeacherLabeller:
 
 # The simulator settings a teacher checkpoint records (`train-teacher`) and is driven with.
 RECORDED_SIM_SETTINGS = ('max_agents', 'max_roads', 'goal_beyond_end_m', 'long_scene_s',
-                         'goal_observation', 'view_fov_deg', 'view_origin_m')
+                         'goal_observation', 'view_fov_deg', 'view_origin_m', 'route_tokens',
+                         'route_spacing_m')
 
 
 def recorded_sim_config(config: SimConfig) -> dict:

@@ -29,7 +29,9 @@ from torch import nn
 from opted_teacher.fused import TokenPool, masked_moments
 
 ACTION_SCALE = (4.0, 0.25)     # m/s^2, rad per unit of normalised action
-NUM_ROAD_TYPES = 8
+# Road-token types: 0 (padding), RoadType 1..7, and 8 for a route token (kernels.ROUTE_TOKEN_TYPE).
+# Checkpoints from before route tokens have 8; `load_teacher` gives them a zero column for it.
+NUM_ROAD_TYPES = 9
 EGO_FEATURES, AGENT_FEATURES, ROAD_FEATURES = 9, 7, 7
 PATHS = ('auto', 'fused', 'folded', 'reference')     # AttentionTeacher.features
 
@@ -402,10 +404,23 @@ def save_teacher(path, model: nn.Module, extra: dict | None = None):
     save_checkpoint(path, 'opted-teacher-1', model, extra)
 
 
+def _with_route_type(state: dict, expected: dict) -> dict:
+    """A state dict of a checkpoint saved before the route-token type (8 road-token types): the
+    first Linear of each road encoder gets a zero input column for it, so the teacher is the same
+    function on every observation without route tokens."""
+    out = dict(state)
+    for name, want in expected.items():
+        have = state.get(name)
+        if ('road_enc' in name and have is not None and have.dim() == 2 and want.dim() == 2
+                and have.shape[0] == want.shape[0] and have.shape[1] == want.shape[1] - 1):
+            out[name] = torch.cat([have, have.new_zeros(have.shape[0], 1)], 1)
+    return out
+
+
 def load_teacher(path) -> tuple[nn.Module, dict]:
     from opted_sim.checkpoint import load_payload
     payload = load_payload(path, 'opted-teacher-1', 'teacher')
     model = build_teacher(TeacherConfig(**payload['config']))
-    model.load_state_dict(payload['state_dict'])
+    model.load_state_dict(_with_route_type(payload['state_dict'], model.state_dict()))
     model.eval()
     return model, payload

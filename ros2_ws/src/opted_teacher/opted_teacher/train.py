@@ -30,12 +30,14 @@ SETTINGS = ('scenes', 'kind', 'reward', 'num_envs', 'rollout_steps', 'max_agents
             'width', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed', 'init_from',
             'bc_init_epochs', 'bptt_steps', 'random_start_s', 'bc_coef', 'bc_scenes',
             'perturb_fraction', 'perturb_lateral_m', 'perturb_yaw_rad', 'goal_beyond_end_m',
-            'anneal_lr', 'long_scene_s', 'goal_observation', 'view_fov_deg')
+            'anneal_lr', 'long_scene_s', 'goal_observation', 'view_fov_deg', 'route_tokens',
+            'route_spacing_m')
 # the settings of runs recorded before the settings existed
 IMPLIED = {'bptt_steps': 1, 'random_start_s': 0.0, 'bc_coef': 0.0, 'bc_scenes': '',
            'perturb_fraction': 0.0, 'perturb_lateral_m': 3.0, 'perturb_yaw_rad': 0.25,
            'goal_beyond_end_m': 0.0, 'anneal_lr': False, 'long_scene_s': SimConfig.long_scene_s,
-           'goal_observation': SimConfig.goal_observation, 'view_fov_deg': SimConfig.view_fov_deg}
+           'goal_observation': SimConfig.goal_observation, 'view_fov_deg': SimConfig.view_fov_deg,
+           'route_tokens': 0, 'route_spacing_m': SimConfig.route_spacing_m}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -102,6 +104,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "segments within this angle ahead of the camera students' front camera "
                         '(90: what that camera sees); 360: all round. Recorded in the checkpoint; '
                         'Lambda and evaluate use it')
+    p.add_argument('--route-tokens', type=int, default=SimConfig.route_tokens,
+                   help='SimConfig.route_tokens: the logged route ahead as this many road tokens '
+                        '(privileged), every --route-spacing-m m along it from the ego, in the ego '
+                        "frame and masked past the route's end; 0: the goal point alone. Recorded "
+                        'in the checkpoint; Lambda and evaluate use it')
+    p.add_argument('--route-spacing-m', type=float, default=SimConfig.route_spacing_m,
+                   help='SimConfig.route_spacing_m: m between route tokens')
     p.add_argument('--checkpoint-every', type=int, default=10, help='iterations')
     p.add_argument('--threads', type=int, default=2, help='torch threads')
     p.add_argument('--device', default='auto',
@@ -149,7 +158,8 @@ def main(argv=None) -> int:
                            goal_beyond_end_m=args.goal_beyond_end_m,
                            long_scene_s=args.long_scene_s,
                            goal_observation=args.goal_observation,
-                           view_fov_deg=args.view_fov_deg)
+                           view_fov_deg=args.view_fov_deg, route_tokens=args.route_tokens,
+                           route_spacing_m=args.route_spacing_m)
     scenes = load_scene_set(args.scenes, progress=True)
     bank = pack_scenes(scenes, sim_config.bank_config())
     # The bank holds everything the run reads; the scene objects would stay in memory for the
