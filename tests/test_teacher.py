@@ -943,3 +943,18 @@ def test_a_teacher_saved_before_route_tokens_loads_blind_to_them_and_records_the
         routed.reset(np.arange(bank.num_scenes))
         # The route tokens are real road tokens to it (type 8): a trained teacher can read them.
         assert routed.obs.road_mask[:, 16:].any()
+
+
+def test_teacher_curves_draws_several_runs_and_names_a_folder_without_a_log(tmp_path, capsys):
+    from opted_teacher.train import curves_main
+    header = 'iteration,env_steps,episode_return,mean_reward,approx_kl\n'
+    for name, slope in (('a', 1.0), ('b', 2.0)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / 'log.csv').write_text(header + ''.join(
+            f'{i},{i * 100},{slope * i},{0.01 * i},0.001\n' for i in range(1, 31)))
+    out = tmp_path / 'curves.png'
+    assert curves_main([f'first={tmp_path / "a"}', str(tmp_path / 'b'), '--out', str(out)]) == 0
+    assert out.stat().st_size > 1000 and out.read_bytes()[:4] == b'\x89PNG'
+    with pytest.raises(SystemExit):
+        curves_main([str(tmp_path / 'missing'), '--out', str(out)])
+    assert 'missing: no log.csv' in capsys.readouterr().err

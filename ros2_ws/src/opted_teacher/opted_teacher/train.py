@@ -120,22 +120,55 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def plot_curve(log_path: Path, png: Path):
+    plot_curves({log_path.parent.name: log_path}, png)
+
+
+def plot_curves(logs: dict, png: Path, smooth: int = 1):
+    """Episode return, mean reward and approximate KL against environment steps of one or more
+    runs' log.csv (`logs`: label -> path), each curve a running mean over `smooth` iterations."""
     import csv
 
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
-    rows = list(csv.DictReader(open(log_path)))
-    if not rows:
-        return
-    steps = [float(r['env_steps']) for r in rows]
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.5))
+    for label, log_path in logs.items():
+        rows = list(csv.DictReader(open(log_path)))
+        if not rows:
+            continue
+        steps = np.array([float(r['env_steps']) for r in rows])
+        for ax, key in zip(axes, ('episode_return', 'mean_reward', 'approx_kl')):
+            values = np.array([float(r[key]) for r in rows])
+            if smooth > 1 and len(values) >= smooth:
+                values = np.convolve(values, np.ones(smooth) / smooth, mode='valid')
+            ax.plot(steps[len(steps) - len(values):], values, label=label)
     for ax, key in zip(axes, ('episode_return', 'mean_reward', 'approx_kl')):
-        ax.plot(steps, [float(r[key]) for r in rows])
         ax.set_xlabel('environment steps')
-        ax.set_title(key)
+        ax.set_title(key + (f' (running mean of {smooth})' if smooth > 1 else ''))
+    if len(logs) > 1:
+        axes[0].legend(fontsize=7)
     fig.tight_layout()
     save_figure(fig, png)
+
+
+def curves_main(argv=None) -> int:
+    """`scripts/opted teacher-curves`: the learning curves of several train-teacher runs in one
+    PNG, to compare levers."""
+    p = argparse.ArgumentParser(prog='opted teacher-curves', description=curves_main.__doc__)
+    p.add_argument('runs', nargs='+', help='run folders (each with a log.csv), or label=folder')
+    p.add_argument('--out', type=Path, required=True, help='the PNG to write')
+    p.add_argument('--smooth', type=int, default=10, help='running mean over this many iterations')
+    args = p.parse_args(argv)
+    logs = {}
+    for item in args.runs:
+        label, sep, folder = item.partition('=')
+        folder = Path(folder if sep else label)
+        if not (folder / 'log.csv').is_file():
+            p.error(f'{folder}: no log.csv (not a train-teacher run folder)')
+        logs[label if sep else folder.name] = folder / 'log.csv'
+    plot_curves(logs, args.out, max(args.smooth, 1))
+    print(f'wrote {args.out} ({len(logs)} runs)')
+    return 0
 
 
 def main(argv=None) -> int:

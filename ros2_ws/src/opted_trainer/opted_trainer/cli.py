@@ -34,6 +34,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                    'replay the real WOMD logs through the simulator and report the exceptions'),
     'train-teacher': ('opted_teacher.train:main',
                       'PPO training of the privileged teacher (resumable run folder)'),
+    'teacher-curves': ('opted_teacher.train:curves_main',
+                       'the learning curves of several train-teacher runs in one PNG'),
     'ensemble-teacher': ('opted_teacher.ensemble:main',
                          'one teacher checkpoint acting as the average of several trained '
                          'attention teachers'),

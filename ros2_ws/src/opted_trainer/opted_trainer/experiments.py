@@ -43,6 +43,23 @@ STUDENTS = {'ltf': REPO / 'checkpoints' / 'student-ltf' / 'student.pt',
             'vavam': REPO / 'checkpoints' / 'student-vavam' / 'student.pt'}
 METHODS = ('base', 'bc', 'road', 'opted')
 SHIPPED_TEACHER = REPO / 'checkpoints' / 'teacher-attention' / 'teacher.pt'   # the labeller
+# The vectorized study's attention teacher (Table III, sample efficiency). Its action students
+# read the teacher's own observation, which holds no route tokens (SimConfig.route_tokens), so it
+# keeps the labeller from before them (`_vector_study_teacher` refuses one that has them).
+VECTOR_STUDY_TEACHER = REPO / 'checkpoints' / 'teacher-attention' / 'teacher-v1.pt'
+
+
+def _vector_study_teacher(path) -> str | None:
+    """Why the teacher at `path` cannot label the vectorized study's action students (which
+    read its observation), or None when it can."""
+    from opted_teacher.lambda_labeller import teacher_sim_config
+    from opted_teacher.policy import load_teacher
+    tokens = teacher_sim_config(load_teacher(path)[1]).route_tokens
+    if tokens:
+        return (f'{path}: observes {tokens} route tokens (sim_config.route_tokens), which the '
+                'action students of the vectorized study do not read; give a teacher trained '
+                f'without them (default {VECTOR_STUDY_TEACHER.name})')
+    return None
 
 
 def _commit() -> str:
@@ -224,7 +241,8 @@ def sample_efficiency(argv=None) -> int:
                                 description='scene score against closed-loop training episodes '
                                             'for OPTED and RLFT from the same BC action student')
     p.add_argument('--student', default=str(REPO / 'checkpoints' / 'student-action' / 'student.pt'))
-    p.add_argument('--teacher', default=str(SHIPPED_TEACHER))
+    p.add_argument('--teacher', default=str(VECTOR_STUDY_TEACHER),
+                   help='attention teacher without route tokens (the students read its observation)')
     p.add_argument('--scenes', default='gen:target:2000:1', help='training scenes')
     p.add_argument('--eval-scenes', default='gen:target:200:1000', help='held-out scenes')
     p.add_argument('--opted-iterations', type=int, default=60, help='32 episodes each')
@@ -250,6 +268,10 @@ def sample_efficiency(argv=None) -> int:
     torch.set_num_threads(1)
     keep_freed_memory()     # RLFT runs PPO updates (see ppo.keep_freed_memory)
     started = time.perf_counter()
+    refused = _vector_study_teacher(args.teacher)
+    if refused:
+        print(f'opted experiment sample-efficiency: --teacher {refused}', file=sys.stderr)
+        return 2
     student, payload = load_teacher(args.student)
     teacher, _ = load_teacher(args.teacher)
     sim_config = teacher_sim_config(payload, max_agents=32, max_roads=64)
@@ -515,7 +537,7 @@ def controller_experiment(argv=None) -> int:
     return 0
 
 
-TEACHERS = {'attention + dense (ours)': SHIPPED_TEACHER,
+TEACHERS = {'attention + dense (ours)': VECTOR_STUDY_TEACHER,
             'LSTM + sparse': REPO / 'checkpoints' / 'teacher-lstm-sparse' / 'teacher.pt',
             'LSTM + dense': REPO / 'checkpoints' / 'teacher-lstm-dense' / 'teacher.pt'}
 WAYPOINT_STUDENT = REPO / 'checkpoints' / 'student-vector-waypoint' / 'student.pt'
@@ -588,6 +610,10 @@ def table3(argv=None) -> int:
             return 2
         if not Path(path).is_file():
             print(f"opted experiment table3: teacher '{name}': no file {path}", file=sys.stderr)
+            return 2
+        refused = _vector_study_teacher(path)
+        if refused:
+            print(f"opted experiment table3: teacher '{name}': {refused}", file=sys.stderr)
             return 2
         teachers[name] = Path(path)
     if not teachers:
