@@ -115,3 +115,17 @@ def test_table3_refuses_a_bad_teacher_list_by_name(tmp_path, checkpoints, capsys
     assert table3(_args(tmp_path, checkpoints, **{'--teachers': 'x=/nope/teacher.pt'})) == 2
     assert "teacher 'x': no file /nope/teacher.pt" in capsys.readouterr().err
     assert not (tmp_path / 'results').exists()
+
+
+def test_the_vectorized_study_refuses_a_teacher_that_observes_route_tokens(tmp_path, capsys):
+    """Its action students read the teacher's own observation, which for such a teacher holds
+    route tokens they do not: table3 and sample-efficiency name the teacher and stop."""
+    from opted_teacher.policy import TeacherConfig, build_teacher, save_teacher
+    from opted_trainer import experiments
+    routed = tmp_path / 'routed.pt'
+    save_teacher(routed, build_teacher(TeacherConfig(width=16, heads=2)),
+                 {'sim_config': {'max_agents': 32, 'max_roads': 64, 'route_tokens': 12}})
+    assert experiments.main(['table3', '--teachers', f'routed={routed}', '--seeds', '1']) == 2
+    assert f"teacher 'routed': {routed}: observes 12 route tokens" in capsys.readouterr().err
+    assert experiments.main(['sample-efficiency', '--teacher', str(routed)]) == 2
+    assert 'observes 12 route tokens' in capsys.readouterr().err

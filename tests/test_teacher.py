@@ -237,12 +237,15 @@ def test_update_gradients_do_not_depend_on_the_chunk_split_or_the_worker_shards(
                                                          abs=1e-7)
 
 
-def test_the_fast_rollout_collects_what_the_module_would_in_any_number_of_shards():
+@pytest.mark.parametrize('seed', [1, 2, 3])
+def test_the_fast_rollout_collects_what_the_module_would_in_any_number_of_shards(seed):
     # PPOTrainer.collect: the envs in row shards on two worker threads (each a Simulator.shard,
     # stepped and reset by its thread), the attention teacher through AttentionInference
     # (_rollout_policy). Every draw is made per env before the rollout, so the same seed gives
-    # the same rollout as the module's forward on one thread, up to float32 rounding (relative
-    # 1e-4 here: the randomised weights make this small network ill-conditioned).
+    # the same rollout as the module's forward on one thread, up to float32 rounding. The
+    # weights are drawn at the scale of an initialised layer (0.25 = 1/sqrt(width)); at twice
+    # that the network saturates and a rounding difference can flip a step of a 96-step rollout,
+    # which is chaos of the closed loop, not a difference of the two paths.
     bank = pack_scenes([_accelerating_scene(), scene_with([(40.0, 0.0, 0.0, 4.0, 2.0)])])
     rollouts = []
     for fast, threads in ((False, 1), (True, 2), (False, 2)):
@@ -250,7 +253,7 @@ def test_the_fast_rollout_collects_what_the_module_would_in_any_number_of_shards
         trainer = PPOTrainer(Simulator(bank, 8, SimConfig(max_agents=4, max_roads=8)),
                              DenseRouteReward(), PPOConfig(num_envs=8, rollout_steps=96, seed=5),
                              TeacherConfig(width=16, heads=2))
-        _randomised(trainer.model)
+        _randomised(trainer.model, seed, scale=0.25)
         trainer.fast_rollout, trainer.min_shard_rows = fast, 4
         assert len(trainer._shards(torch.arange(8), 1)) == threads
         rollouts.append((trainer, trainer.collect(), trainer.sim.state.copy()))
@@ -261,13 +264,13 @@ def test_the_fast_rollout_collects_what_the_module_would_in_any_number_of_shards
     assert slow.ends.sum() > 0                         # truncations and their bootstraps
     for trainer, quick, state in others:
         for name in ('actions', 'log_probs', 'values', 'rewards', 'next_values', 'ends'):
-            torch.testing.assert_close(getattr(slow, name), getattr(quick, name), rtol=1e-3,
-                                       atol=1e-3, msg=name)
+            torch.testing.assert_close(getattr(slow, name), getattr(quick, name), rtol=1e-4,
+                                       atol=1e-4, msg=name)
         for key, value in slow.obs.items():
-            torch.testing.assert_close(value, quick.obs[key], rtol=1e-3, atol=1e-3, msg=key)
+            torch.testing.assert_close(value, quick.obs[key], rtol=1e-4, atol=1e-4, msg=key)
         np.testing.assert_array_equal(state.scene, end_state.scene)    # the same resets
-        np.testing.assert_allclose(state.ego, end_state.ego, rtol=1e-3, atol=1e-3)
-        assert trainer.finished_returns == pytest.approx(module.finished_returns, rel=1e-3)
+        np.testing.assert_allclose(state.ego, end_state.ego, rtol=1e-4, atol=1e-4)
+        assert trainer.finished_returns == pytest.approx(module.finished_returns, rel=1e-4)
         for a, b in zip(module.model.state_dict().values(), trainer.model.state_dict().values()):
             torch.testing.assert_close(a, b)              # the same running statistics
 
@@ -589,7 +592,7 @@ def test_lambda_labels_do_not_depend_on_the_batch_split():
     sim = Simulator(bank, 1, SimConfig(max_agents=8, max_roads=16))
     model = _randomised(build_teacher(TeacherConfig(width=16, heads=2)))
     with torch.no_grad():
-        model.mean.weight.mul_(0.005)          # actions that vary, within the bounds
+        model.mean.weight.mul_(0.01)          # actions that vary, within the bounds
         model.mean.bias.zero_()
     states = np.repeat(np.arange(bank.num_scenes), 3)
     steps = np.tile([0, 30, 60], bank.num_scenes)

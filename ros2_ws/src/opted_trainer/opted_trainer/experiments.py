@@ -44,9 +44,9 @@ STUDENTS = {'ltf': REPO / 'checkpoints' / 'student-ltf' / 'student.pt',
 METHODS = ('base', 'bc', 'road', 'opted')
 SHIPPED_TEACHER = REPO / 'checkpoints' / 'teacher-attention' / 'teacher.pt'   # the labeller
 # The vectorized study's attention teacher (Table III, sample efficiency). Its action students
-# read the teacher's own observation, which holds no route tokens (SimConfig.route_tokens), so it
-# keeps the labeller from before them (`_vector_study_teacher` refuses one that has them).
-VECTOR_STUDY_TEACHER = REPO / 'checkpoints' / 'teacher-attention' / 'teacher-v1.pt'
+# read the teacher's own observation, so it must hold no route tokens (SimConfig.route_tokens):
+# `_vector_study_teacher` refuses a teacher that has them.
+VECTOR_STUDY_TEACHER = SHIPPED_TEACHER
 
 
 def _vector_study_teacher(path) -> str | None:
@@ -58,7 +58,7 @@ def _vector_study_teacher(path) -> str | None:
     if tokens:
         return (f'{path}: observes {tokens} route tokens (sim_config.route_tokens), which the '
                 'action students of the vectorized study do not read; give a teacher trained '
-                f'without them (default {VECTOR_STUDY_TEACHER.name})')
+                f'without them (the default, {VECTOR_STUDY_TEACHER}, has none)')
     return None
 
 

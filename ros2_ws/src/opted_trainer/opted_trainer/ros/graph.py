@@ -618,7 +618,10 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog='opted graph', description=__doc__.splitlines()[0])
     parser.add_argument('--checkpoint', type=Path, default=DEFAULT_CHECKPOINT,
                         help='student checkpoint (.pt)')
-    parser.add_argument('--scenes', default='womd:test', help='scene set (scenes/sources.py)')
+    parser.add_argument('--scenes', default=None,
+                        help="scene set (docs/scenes.md); default 'womd:test' to drive, "
+                             "'womd:train' with --train (a fine-tune never defaults to a test "
+                             'split)')
     parser.add_argument('--scene-index', type=int, default=0, help='ego-episode of the set')
     parser.add_argument('--teacher', type=Path, default=None,
                         help='teacher checkpoint: also run the label service on every state')
@@ -665,6 +668,8 @@ def main(argv=None) -> int:
         train.add_argument('--' + name.replace('_', '-'), type=type(default), default=default,
                            help=f.metadata.get('doc'))
     args = parser.parse_args(argv)
+    if args.scenes is None:
+        args.scenes = 'womd:train' if args.train or args.worker_group is not None else 'womd:test'
     args.network = network.from_arguments(args)
     if not args.checkpoint.is_file():
         raise SystemExit(f'opted graph: no student checkpoint at {args.checkpoint} '
