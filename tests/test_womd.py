@@ -129,6 +129,14 @@ def test_held_out_split_is_fixed_and_disjoint():
     train, test = womd_files(DATA, 'train'), womd_files(DATA, 'test')
     assert set(train).isdisjoint(test) and len(train) + len(test) == len(list(DATA.glob('*.json.gz')))
     assert 0.15 < len(test) / (len(train) + len(test)) < 0.45
+    # The names themselves: a change of the split rule moves a file and fails here.
+    assert test == ['tfrecord-00000-of-01000_222.json.gz', 'tfrecord-00001-of-01000_307.json.gz',
+                    'tfrecord-00001-of-01000_49.json.gz', 'tfrecord-00003-of-01000_109.json.gz',
+                    'tfrecord-00004-of-01000_157.json.gz', 'tfrecord-00004-of-01000_61.json.gz',
+                    'tfrecord-00068-of-01000_277.json.gz', 'tfrecord-00070-of-01000_251.json.gz',
+                    'tfrecord-00072-of-01000_212.json.gz', 'tfrecord-00072-of-01000_379.json.gz',
+                    'tfrecord-00075-of-01000_392.json.gz', 'tfrecord-00080-of-01000_386.json.gz',
+                    'tfrecord-00083-of-01000_455.json.gz', 'tfrecord-00104-of-01000_31.json.gz']
     assert all(womd_split('/elsewhere/' + name) == 'test' for name in test)   # by name only
     with pytest.raises(ValueError, match='split must be one of'):
         womd_files(DATA, 'validation')
