@@ -961,3 +961,45 @@ def test_teacher_curves_draws_several_runs_and_names_a_folder_without_a_log(tmp_
     with pytest.raises(SystemExit):
         curves_main([str(tmp_path / 'missing'), '--out', str(out)])
     assert 'missing: no log.csv' in capsys.readouterr().err
+
+
+def test_networks_and_ppo_runs_saved_before_route_tokens_load_and_resume(tmp_path):
+    """The zero column for the route type is given where every network loads, not in one loader:
+    the vectorized waypoint student's attention encoder loads a state saved with 8 road types,
+    and a PPO run folder saved then resumes (its optimiser moments get the same column) and
+    trains on."""
+    from opted_student.vector_waypoint import VectorWaypointConfig, VectorWaypointStudent
+    key = 'road_enc.0.weight'
+    student = VectorWaypointStudent(VectorWaypointConfig(width=16, heads=2))
+    old = {k: (v[:, :-1] if k == 'encoder.' + key else v) for k, v in student.state_dict().items()}
+    fresh = VectorWaypointStudent(VectorWaypointConfig(width=16, heads=2))
+    fresh.load_state_dict(old)
+    torch.testing.assert_close(fresh.encoder.road_enc[0].weight[:, :-1], old['encoder.' + key])
+    assert torch.all(fresh.encoder.road_enc[0].weight[:, -1] == 0)
+
+    torch.set_num_threads(1)
+    bank = pack_scenes([scene_with([])])
+
+    def trainer():
+        return PPOTrainer(Simulator(bank, 4, SimConfig(max_agents=4, max_roads=8)),
+                          DenseRouteReward(), PPOConfig(num_envs=4, rollout_steps=4, seed=0),
+                          TeacherConfig(width=16, heads=2))
+    first = trainer()
+    first.train_iteration()
+    path = tmp_path / 'checkpoint.pt'
+    first.save(path)
+    payload = torch.load(path, weights_only=True)
+    index = [name for name, _ in first.model.named_parameters()].index(key)
+    payload['state_dict'][key] = payload['state_dict'][key][:, :-1]
+    moments = payload['optimiser']['state'][index]
+    for name in ('exp_avg', 'exp_avg_sq'):
+        moments[name] = moments[name][:, :-1]
+    torch.save(payload, path)
+    resumed = trainer()
+    resumed.restore(path)
+    assert resumed.iteration == 1
+    assert torch.all(resumed.model.road_enc[0].weight[:, -1] == 0)
+    state = resumed.optimiser.state[resumed.model.road_enc[0].weight]
+    assert state['exp_avg'].shape == resumed.model.road_enc[0].weight.shape
+    assert torch.all(state['exp_avg'][:, -1] == 0)
+    assert resumed.train_iteration()['iteration'] == 2

@@ -26,7 +26,8 @@ def single_observation_space(config: SimConfig) -> gym.spaces.Dict:
     return gym.spaces.Dict({
         'ego': box(K.EGO_FEATURES), 'agents': box(m, K.AGENT_FEATURES),
         'agent_mask': gym.spaces.MultiBinary(m), 'roads': box(r, K.ROAD_FEATURES),
-        'road_type': gym.spaces.Box(0, K.ROUTE_TOKEN_TYPE, (r,), np.int8), 'road_mask': gym.spaces.MultiBinary(r)})
+        'road_type': gym.spaces.Box(0, K.ROUTE_TOKEN_TYPE, (r,), np.int8),
+        'road_mask': gym.spaces.MultiBinary(r)})
 
 
 class DrivingVectorEnv(gym.vector.VectorEnv):

@@ -205,7 +205,31 @@ def _hidden(encoder: nn.Sequential, x):
     return x
 
 
-class AttentionTeacher(nn.Module):
+def with_route_type_column(saved: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
+    """`saved`, a road encoder's first-layer tensor (weight, or an optimiser moment of it) from
+    before the route-token type, with a zero input column for that type where `current` has one
+    column more; otherwise `saved` as it is."""
+    if (saved.dim() == 2 and current.dim() == 2 and saved.shape[0] == current.shape[0]
+            and saved.shape[1] == current.shape[1] - 1):
+        return torch.cat([saved, saved.new_zeros(saved.shape[0], 1)], 1)
+    return saved
+
+
+class _RoadTypesUpgrade:
+    """A network whose `road_enc` takes the road-token types one-hot: a state dict saved when
+    there were 8 types (before the route token) loads with a zero input column for the ninth, so
+    the network is the same function on observations without route tokens. Every loader gets it
+    (teachers, the vectorized waypoint student's encoder, PPO resumes)."""
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        for name, param in self.road_enc.named_parameters():
+            key = f'{prefix}road_enc.{name}'
+            if key in state_dict:
+                state_dict[key] = with_route_type_column(state_dict[key], param)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+
+class AttentionTeacher(_RoadTypesUpgrade, nn.Module):
     def __init__(self, config: TeacherConfig = TeacherConfig()):
         super().__init__()
         w = config.width
@@ -274,7 +298,7 @@ class AttentionTeacher(nn.Module):
         return None
 
 
-class PufferBaseline(nn.Module):
+class PufferBaseline(_RoadTypesUpgrade, nn.Module):
     """PufferDrive's network: block encoders, max-pooling, an LSTM cell of `hidden` units."""
 
     def __init__(self, config: TeacherConfig = TeacherConfig(kind='puffer')):
@@ -404,23 +428,10 @@ def save_teacher(path, model: nn.Module, extra: dict | None = None):
     save_checkpoint(path, 'opted-teacher-1', model, extra)
 
 
-def _with_route_type(state: dict, expected: dict) -> dict:
-    """A state dict of a checkpoint saved before the route-token type (8 road-token types): the
-    first Linear of each road encoder gets a zero input column for it, so the teacher is the same
-    function on every observation without route tokens."""
-    out = dict(state)
-    for name, want in expected.items():
-        have = state.get(name)
-        if ('road_enc' in name and have is not None and have.dim() == 2 and want.dim() == 2
-                and have.shape[0] == want.shape[0] and have.shape[1] == want.shape[1] - 1):
-            out[name] = torch.cat([have, have.new_zeros(have.shape[0], 1)], 1)
-    return out
-
-
 def load_teacher(path) -> tuple[nn.Module, dict]:
     from opted_sim.checkpoint import load_payload
     payload = load_payload(path, 'opted-teacher-1', 'teacher')
     model = build_teacher(TeacherConfig(**payload['config']))
-    model.load_state_dict(_with_route_type(payload['state_dict'], model.state_dict()))
+    model.load_state_dict(payload['state_dict'])
     model.eval()
     return model, payload

@@ -25,7 +25,7 @@ from opted_sim.simulator import SimState, Simulator
 from opted_teacher.inference import AttentionInference
 from opted_teacher.policy import (
     AttentionTeacher, TeacherConfig, build_teacher, gaussian_entropy, gaussian_log_prob,
-    save_teacher, to_physical,
+    save_teacher, to_physical, with_route_type_column,
 )
 from opted_teacher.workers import in_worker, run_parts
 
@@ -604,7 +604,17 @@ class PPOTrainer:
     def restore(self, path):
         payload = torch.load(path, map_location='cpu', weights_only=True)
         self.model.load_state_dict(payload['state_dict'])
-        self.optimiser.load_state_dict(payload['optimiser'])
+        optimiser = payload['optimiser']
+        params = [p for group in self.optimiser.param_groups for p in group['params']]
+        road = {id(p) for p in self.model.road_enc.parameters()}
+        for index, moments in optimiser['state'].items():
+            # a run saved before the route-token type: its road encoder's moments get the zero
+            # column its weights got (policy.with_route_type_column)
+            if id(params[int(index)]) in road:
+                for key, value in moments.items():
+                    if torch.is_tensor(value):
+                        moments[key] = with_route_type_column(value, params[int(index)])
+        self.optimiser.load_state_dict(optimiser)
         self.iteration, self.env_steps = int(payload['iteration']), int(payload['env_steps'])
         torch.set_rng_state(payload['torch_rng'])
         self.rng = _rng_from_tensors(payload['numpy_rng'])

@@ -123,6 +123,9 @@ def plot_curve(log_path: Path, png: Path):
     plot_curves({log_path.parent.name: log_path}, png)
 
 
+CURVE_KEYS = ('episode_return', 'mean_reward', 'approx_kl')
+
+
 def plot_curves(logs: dict, png: Path, smooth: int = 1):
     """Episode return, mean reward and approximate KL against environment steps of one or more
     runs' log.csv (`logs`: label -> path), each curve a running mean over `smooth` iterations."""
@@ -137,12 +140,12 @@ def plot_curves(logs: dict, png: Path, smooth: int = 1):
         if not rows:
             continue
         steps = np.array([float(r['env_steps']) for r in rows])
-        for ax, key in zip(axes, ('episode_return', 'mean_reward', 'approx_kl')):
+        for ax, key in zip(axes, CURVE_KEYS):
             values = np.array([float(r[key]) for r in rows])
             if smooth > 1 and len(values) >= smooth:
                 values = np.convolve(values, np.ones(smooth) / smooth, mode='valid')
             ax.plot(steps[len(steps) - len(values):], values, label=label)
-    for ax, key in zip(axes, ('episode_return', 'mean_reward', 'approx_kl')):
+    for ax, key in zip(axes, CURVE_KEYS):
         ax.set_xlabel('environment steps')
         ax.set_title(key + (f' (running mean of {smooth})' if smooth > 1 else ''))
     if len(logs) > 1:

@@ -43,22 +43,19 @@ STUDENTS = {'ltf': REPO / 'checkpoints' / 'student-ltf' / 'student.pt',
             'vavam': REPO / 'checkpoints' / 'student-vavam' / 'student.pt'}
 METHODS = ('base', 'bc', 'road', 'opted')
 SHIPPED_TEACHER = REPO / 'checkpoints' / 'teacher-attention' / 'teacher.pt'   # the labeller
-# The vectorized study's attention teacher (Table III, sample efficiency). Its action students
-# read the teacher's own observation, so it must hold no route tokens (SimConfig.route_tokens):
-# `_vector_study_teacher` refuses a teacher that has them.
-VECTOR_STUDY_TEACHER = SHIPPED_TEACHER
 
 
 def _vector_study_teacher(path) -> str | None:
-    """Why the teacher at `path` cannot label the vectorized study's action students (which
-    read its observation), or None when it can."""
+    """Why the teacher at `path` cannot label the vectorized study's action students (Table
+    III, sample efficiency), or None when it can: they read the teacher's own observation, so
+    it must hold no route tokens (SimConfig.route_tokens)."""
     from opted_teacher.lambda_labeller import teacher_sim_config
     from opted_teacher.policy import load_teacher
     tokens = teacher_sim_config(load_teacher(path)[1]).route_tokens
     if tokens:
         return (f'{path}: observes {tokens} route tokens (sim_config.route_tokens), which the '
                 'action students of the vectorized study do not read; give a teacher trained '
-                f'without them (the default, {VECTOR_STUDY_TEACHER}, has none)')
+                f'without them (the default, {SHIPPED_TEACHER}, has none)')
     return None
 
 
@@ -241,8 +238,9 @@ def sample_efficiency(argv=None) -> int:
                                 description='scene score against closed-loop training episodes '
                                             'for OPTED and RLFT from the same BC action student')
     p.add_argument('--student', default=str(REPO / 'checkpoints' / 'student-action' / 'student.pt'))
-    p.add_argument('--teacher', default=str(VECTOR_STUDY_TEACHER),
-                   help='attention teacher without route tokens (the students read its observation)')
+    p.add_argument('--teacher', default=str(SHIPPED_TEACHER),
+                   help='attention teacher without route tokens (the students read its '
+                        'observation)')
     p.add_argument('--scenes', default='gen:target:2000:1', help='training scenes')
     p.add_argument('--eval-scenes', default='gen:target:200:1000', help='held-out scenes')
     p.add_argument('--opted-iterations', type=int, default=60, help='32 episodes each')
@@ -537,7 +535,7 @@ def controller_experiment(argv=None) -> int:
     return 0
 
 
-TEACHERS = {'attention + dense (ours)': VECTOR_STUDY_TEACHER,
+TEACHERS = {'attention + dense (ours)': SHIPPED_TEACHER,
             'LSTM + sparse': REPO / 'checkpoints' / 'teacher-lstm-sparse' / 'teacher.pt',
             'LSTM + dense': REPO / 'checkpoints' / 'teacher-lstm-dense' / 'teacher.pt'}
 WAYPOINT_STUDENT = REPO / 'checkpoints' / 'student-vector-waypoint' / 'student.pt'
