@@ -305,7 +305,7 @@ def test_sim_node_realtime_mode_steps_on_the_wall_clock_and_counts_missed_comman
 
     from opted_sim.render.camera import CameraSpec
     from opted_sim.ros.sim_node import SimNode
-    from opted_sim.ros.sync import LOCKSTEP_QOS
+    from opted_common.ros.sync import LOCKSTEP_QOS
 
     sim = SimNode(cameras=[CameraSpec(width_px=64, height_px=32)], context=ros_context,
                   parameter_overrides=[Parameter('scene_index', value=SCENE_INDEX),
@@ -354,7 +354,7 @@ def test_sim_node_realtime_mode_steps_on_the_wall_clock_and_counts_missed_comman
 
 
 def test_bench_graph_prints_its_figures_as_one_json_line(checkpoint, capsys, one_thread):
-    from opted_trainer import bench_graph
+    from opted_trainer.ros import bench as bench_graph
     assert bench_graph.main(['--checkpoint', str(checkpoint), '--steps', '5',
                              '--realtime-s', '1']) == 0
     lines = capsys.readouterr().out.strip().splitlines()

@@ -54,7 +54,8 @@ def test_table3_builds_every_row_and_resumes(tmp_path, checkpoints, capsys):
     from opted_sim.scenes.sources import load_scene_set
     from opted_sim.simulator import SimConfig
     from opted_teacher.policy import load_teacher
-    from opted_trainer.experiments import _vector_metrics, table3
+    from opted_trainer.experiments.table3 import table3
+    from opted_trainer.experiments.vectorized import vector_metrics
     with torch_threads(1):
         assert table3(_args(tmp_path, checkpoints)) == 0
     record = json.loads((tmp_path / 'results' / 'table3.json').read_text())
@@ -73,7 +74,7 @@ def test_table3_builds_every_row_and_resumes(tmp_path, checkpoints, capsys):
     sim = SimConfig(max_agents=32, max_roads=64)
     no_corridor = MetricsConfig(corridor_m=float('inf'))
     for label, key in (('Teacher: lstm', 'lstm'), ('Action student (BC)', 'student')):
-        direct = _vector_metrics(load_teacher(checkpoints[key])[0], bank, sim, no_corridor)
+        direct = vector_metrics(load_teacher(checkpoints[key])[0], bank, sim, no_corridor)
         got = rows[label][0]['gen:target:3:1000']
         for metric in ('scene_score', 'progress', 'jerk_w1_lon_mps3'):
             assert got[metric] == pytest.approx(direct[metric], abs=1e-9), (label, metric)
@@ -109,7 +110,7 @@ def test_table3_builds_every_row_and_resumes(tmp_path, checkpoints, capsys):
 
 
 def test_table3_refuses_a_bad_teacher_list_by_name(tmp_path, checkpoints, capsys):
-    from opted_trainer.experiments import table3
+    from opted_trainer.experiments.table3 import table3
     assert table3(_args(tmp_path, checkpoints, **{'--teachers': 'attn'})) == 2
     assert "'attn' is not 'name=path'" in capsys.readouterr().err
     assert table3(_args(tmp_path, checkpoints, **{'--teachers': 'x=/nope/teacher.pt'})) == 2

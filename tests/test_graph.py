@@ -31,14 +31,14 @@ _spin_until = functools.partial(spin_until, timeout_s=20.0)
 
 
 def _stamp(step):
-    from opted_sim.ros.sync import time_from_ns
+    from opted_common.ros.sync import time_from_ns
     return time_from_ns(step * 100_000_000)
 
 
 def test_lockstep_graph_drives_exactly_like_the_in_process_driver(ros_context, checkpoint):
     from opted_sim.bank import pack_scenes
     from opted_sim.closed_loop import drive, evaluate
-    from opted_sim.control.mpc import ControlStatus
+    from opted_control.mpc import ControlStatus
     from opted_sim.render.rasterizer import Rasterizer
     from opted_sim.scenes.sources import load_scene_set
     from opted_student.driver import CameraStudentDriver
@@ -85,7 +85,7 @@ def test_sim_node_steps_only_on_the_command_for_its_current_state(ros_context):
 
     from opted_sim.render.camera import CameraSpec, camera_info
     from opted_sim.ros.sim_node import SimNode
-    from opted_sim.ros.sync import LOCKSTEP_QOS, stamp_ns
+    from opted_common.ros.sync import LOCKSTEP_QOS, stamp_ns
 
     camera = CameraSpec(width_px=64, height_px=32)
     sim = SimNode(cameras=[camera], context=ros_context, parameter_overrides=[
@@ -149,7 +149,7 @@ def _header(stamp, frame_id='base_link'):
 
 
 def _vehicle_state(peer_pubs, stamp, speed=10.0, steer=0.1):
-    from opted_sim.ros.vehicle_topics import vehicle_messages
+    from opted_common.ros.vehicle_topics import vehicle_messages
     from std_msgs.msg import Header
     ego = np.array([5.0, -3.0, 0.4, speed, 0.5, steer])
     for publisher, msg in zip(peer_pubs, vehicle_messages(Header(stamp=stamp, frame_id='map'),
@@ -171,8 +171,8 @@ def test_controller_rejects_a_nan_plan_with_a_safe_braking_command(ros_context):
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
-    from opted_sim.ros.controller_node import ControllerNode
-    from opted_sim.ros.sync import LOCKSTEP_QOS, stamp_ns
+    from opted_control.ros.controller_node import ControllerNode
+    from opted_common.ros.sync import LOCKSTEP_QOS, stamp_ns
 
     controller = ControllerNode(context=ros_context)
     peer = Node('controller_peer', context=ros_context)
@@ -236,8 +236,8 @@ def test_student_node_plans_like_the_model_and_reloads_its_decoder(ros_context, 
 
     from opted_sim.ros.sim_node import image_message
     from opted_sim.render.camera import CameraSpec
-    from opted_sim.ros.sync import LATCHED_INPUT_QOS, LATCHED_QOS, LOCKSTEP_QOS
-    from opted_sim.ros.vehicle_topics import vehicle_messages
+    from opted_common.ros.sync import LATCHED_INPUT_QOS, LATCHED_QOS, LOCKSTEP_QOS
+    from opted_common.ros.vehicle_topics import vehicle_messages
     from opted_student.models import (
         architecture_json, build_student, decoder_state_bytes, ltf_config,
         measurements_to_tensors, sha256_hex,

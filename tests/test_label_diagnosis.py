@@ -91,7 +91,7 @@ def test_labels_against_the_log_are_zero_for_the_log_and_hand_computed_for_a_bra
 
 
 def test_label_gap_rows_name_checkpoints_that_share_a_file_name_by_their_paths():
-    from opted_trainer.experiments import checkpoint_names
+    from opted_trainer.experiments.common import checkpoint_names
     assert checkpoint_names(['checkpoints/t/teacher.pt', 'runs/a/teacher.pt', 'x/teacher-hr.pt']) \
         == ['checkpoints/t/teacher.pt', 'runs/a/teacher.pt', 'teacher-hr.pt']
     assert checkpoint_names(['a/one.pt', 'b/two.pt']) == ['one.pt', 'two.pt']

@@ -294,7 +294,7 @@ def test_json_is_atomic_and_keeps_infinity(tmp_path):
 
 
 def test_atomic_writes_get_a_normal_file_mode_and_keep_a_replaced_one(tmp_path):
-    from opted_sim.atomic import write_text_atomic
+    from opted_common.atomic import write_text_atomic
     old = os.umask(0o027)
     try:
         fresh = tmp_path / 'fresh.md'

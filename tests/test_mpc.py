@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 
 from opted_sim import dynamics
-from opted_sim.control import tracking
-from opted_sim.control import vehicle
-from opted_sim.control.mpc import (
+from opted_control import tracking
+from opted_control import vehicle
+from opted_control.mpc import (
     GRAVITY, ControlStatus, MPCConfig, PlanError, TrackingMPC, plan_reference, to_plan_frame,
 )
 
@@ -407,7 +407,7 @@ def test_batch_reuses_the_built_solver(controllers, monkeypatch):
 
 def test_bench_prints_the_figures_as_its_last_line():
     # A separate process: the benchmark pins itself to one core.
-    out = subprocess.run([sys.executable, '-m', 'opted_sim.control.bench_mpc', '--steps', '2'],
+    out = subprocess.run([sys.executable, '-m', 'opted_control.bench', '--steps', '2'],
                          capture_output=True, text=True, timeout=120, check=True).stdout
     figures = json.loads(out.strip().splitlines()[-1])
     for key in ('fast_median_ms', 'fast_p95_ms', 'ipopt_median_ms', 'ipopt_p95_ms'):

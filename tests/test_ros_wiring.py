@@ -229,8 +229,8 @@ def test_lambda_label_service_on_a_log_replay_source(ros_context):
 
 def test_discovery_stays_on_this_host_unless_asked_and_bad_settings_are_named():
     import rclpy
-    from opted_sim.ros import network
-    from opted_sim.ros.network import NetworkConfig
+    from opted_common.ros import network
+    from opted_common.ros.network import NetworkConfig
     # Nothing exported: local host, no peers, domain 0.
     env = {}
     assert network.apply(NetworkConfig(), env) == {

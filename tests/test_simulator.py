@@ -333,7 +333,7 @@ def test_bad_synchronisation_requests_are_rejected():
 def test_the_numba_cache_folder_follows_every_jitted_source(tmp_path):
     """numba_cache.source_digest changes with the bytes of any module that uses numba (a callee's
     file included), and not with a module that does not."""
-    from opted_sim.numba_cache import source_digest
+    from opted_common.numba_cache import source_digest
     package = tmp_path / 'opted_x' / 'opted_x'
     package.mkdir(parents=True)
     (package / 'kernels.py').write_text('import numba\nSCALE = 1.0\n')

@@ -568,7 +568,7 @@ def test_evaluator_speed_error_hand_computed_and_refused_for_ltf(generated, monk
 
 
 def test_pin_settings_keeps_older_runs_resumable_and_refuses_a_changed_setting(tmp_path, capsys):
-    from opted_sim.run_folder import pin_settings
+    from opted_common.run_folder import pin_settings
     run = tmp_path / 'run'
     run.mkdir()
     (run / 'args.json').write_text('{"student": "vavam", "lr": 0.0005}')   # before ground_texture

@@ -770,7 +770,7 @@ def test_plan_following_teacher_tracks_the_log_through_the_mpc():
 
 
 def test_a_resumed_run_drops_the_log_rows_after_its_checkpoint(tmp_path):
-    from opted_teacher.ppo import truncate_log, write_log_row
+    from opted_common.logs import truncate_log, write_log_row
     log = tmp_path / 'log.csv'
     for i in range(1, 6):       # a run killed after logging iteration 5, checkpointed at 3
         write_log_row(log, {'approx_kl': 0.01 * i, 'iteration': i, 'env_steps': 100 * i})

@@ -3,7 +3,7 @@
 <package format="3">
   <name>opted_sim</name>
   <version>0.1.0</version>
-  <description>Render-free batched driving simulator: scenes (model, WOMD loader, procedural generator), vectorized simulation, metrics, camera renderer and MPC controller.</description>
+  <description>Render-free batched driving simulator: scenes (model, WOMD loader, procedural generator), vectorized simulation, metrics and camera renderer.</description>
   <maintainer email="opted-ros@example.com">OPTED-ROS developers</maintainer>
   <license>Apache-2.0</license>
 
@@ -15,6 +15,7 @@
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>opted_interfaces</exec_depend>
+  <exec_depend>opted_common</exec_depend>
 
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>

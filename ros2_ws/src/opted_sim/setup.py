@@ -14,12 +14,11 @@ setup(
     zip_safe=True,
     maintainer='OPTED-ROS developers',
     maintainer_email='opted-ros@example.com',
-    description='Render-free batched driving simulator: scenes (model, WOMD loader, procedural generator), vectorized simulation, metrics, camera renderer and MPC controller.',
+    description='Render-free batched driving simulator: scenes (model, WOMD loader, procedural generator), vectorized simulation, metrics and camera renderer.',
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
             'sim = opted_sim.ros.sim_node:main',
-            'controller = opted_sim.ros.controller_node:main',
         ],
     },
 )

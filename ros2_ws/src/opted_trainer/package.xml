@@ -13,7 +13,9 @@
   <exec_depend>nav_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>opted_interfaces</exec_depend>
+  <exec_depend>opted_common</exec_depend>
   <exec_depend>opted_sim</exec_depend>
+  <exec_depend>opted_control</exec_depend>
 
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-torch</exec_depend>

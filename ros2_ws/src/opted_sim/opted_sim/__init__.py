@@ -1,4 +1,3 @@
-"""Render-free batched driving simulator: scenes (model, WOMD loader, procedural generator), vectorized simulation, metrics, camera renderer and MPC controller."""
-from opted_sim import numba_cache
-
-numba_cache.configure()
+"""Render-free batched driving simulator: scenes (model, WOMD loader, procedural generator),
+vectorized simulation, metrics and the camera renderer."""
+import opted_common  # noqa: F401  (first: numba caches per source version, opted_common.numba_cache)

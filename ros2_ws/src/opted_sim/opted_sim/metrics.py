@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import wasserstein_distance
 
-from opted_sim.atomic import write_text_atomic  # noqa: F401  (re-exported for reports)
+from opted_common.atomic import write_text_atomic  # noqa: F401  (re-exported for reports)
 
 # Keeps each (episodes x steps x segments) block of the route projection to a few tens of MB.
 _PROJECTION_BLOCK_ELEMENTS = 1 << 21

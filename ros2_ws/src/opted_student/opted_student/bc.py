@@ -20,7 +20,7 @@ import torch
 
 from opted_sim.bank import pack_scenes
 from opted_sim.render.rasterizer import Rasterizer
-from opted_sim.run_folder import pin_settings, save_figure
+from opted_common.run_folder import pin_settings, save_figure
 from opted_sim.scenes.sources import load_scene_set
 from opted_student.data import LogSamples, ade, constant_velocity
 from opted_student.models import (build_student, ltf_config, measurements_to_tensors,
@@ -191,8 +191,8 @@ def main(argv=None) -> int:
         torch.set_rng_state(state['torch_rng'])
         print(f'resumed {run} at step {step}')
 
-    from opted_sim.atomic import write_atomic
-    from opted_teacher.ppo import write_log_row
+    from opted_common.atomic import write_atomic
+    from opted_common.logs import write_log_row
     from tqdm import tqdm
 
     def save():

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from opted_sim.paths import repo_root
-from opted_sim.timing import median_ms
+from opted_common.paths import repo_root
+from opted_common.timing import median_ms
 from opted_student.models import measurements_to_tensors
 
 DEFAULTS = {'ltf': 'checkpoints/student-ltf/student.pt',

@@ -14,8 +14,8 @@ import torch
 
 from opted_sim.bank import SceneBank
 from opted_sim.closed_loop import drive, evaluate
-from opted_sim.control.mpc import MPCConfig
-from opted_sim.control.plan_tracker import PlanTracker
+from opted_control.mpc import MPCConfig
+from opted_control.plan_tracker import PlanTracker
 from opted_sim.render.interface import Renderer
 from opted_sim.simulator import Simulator
 from opted_student.models import measurements_to_tensors

@@ -387,12 +387,12 @@ def _config_from_dict(d: dict) -> StudentConfig:
 
 def save_student(path, model: _Student, extra: dict | None = None):
     """Self-contained checkpoint (config + tensors), written atomically."""
-    from opted_sim.checkpoint import save_checkpoint
+    from opted_common.checkpoint import save_checkpoint
     save_checkpoint(path, FORMAT, model, extra)
 
 
 def load_student(path) -> tuple[_Student, dict]:
-    from opted_sim.checkpoint import load_payload
+    from opted_common.checkpoint import load_payload
     payload = load_payload(path, FORMAT, 'student')
     model = build_student(_config_from_dict(payload['config']))
     model.load_state_dict(payload['state_dict'])

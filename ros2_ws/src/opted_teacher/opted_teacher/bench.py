@@ -10,11 +10,11 @@ import numpy as np
 import torch
 
 from opted_sim.bank import pack_scenes
-from opted_sim.paths import repo_root
+from opted_common.paths import repo_root
 from opted_sim.rewards import DenseRouteReward
 from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig, Simulator
-from opted_sim.timing import median_ms
+from opted_common.timing import median_ms
 from opted_teacher.lambda_labeller import Lambda, TorchTeacher, teacher_sim_config
 from opted_teacher.policy import TeacherConfig, build_teacher, load_teacher
 from opted_teacher.ppo import PPOConfig, PPOTrainer, keep_freed_memory, resolve_device

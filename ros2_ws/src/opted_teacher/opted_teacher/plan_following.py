@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from opted_sim.control.mpc import MPCConfig, TrackingMPC
+from opted_control.mpc import MPCConfig, TrackingMPC
 from opted_sim.simulator import Simulator
 from opted_teacher.lambda_labeller import Lambda
 

@@ -424,12 +424,12 @@ def to_physical(actions: torch.Tensor) -> torch.Tensor:
 
 def save_teacher(path, model: nn.Module, extra: dict | None = None):
     """Self-contained checkpoint (config + tensors), written atomically."""
-    from opted_sim.checkpoint import save_checkpoint
+    from opted_common.checkpoint import save_checkpoint
     save_checkpoint(path, 'opted-teacher-1', model, extra)
 
 
 def load_teacher(path) -> tuple[nn.Module, dict]:
-    from opted_sim.checkpoint import load_payload
+    from opted_common.checkpoint import load_payload
     payload = load_payload(path, 'opted-teacher-1', 'teacher')
     model = build_teacher(TeacherConfig(**payload['config']))
     model.load_state_dict(payload['state_dict'])

@@ -10,7 +10,6 @@ exactly where the last checkpoint left it.
 """
 from __future__ import annotations
 
-import csv
 import dataclasses
 import os
 import time
@@ -637,32 +636,3 @@ def _rng_from_tensors(payload: dict) -> np.random.Generator:
     rng = np.random.default_rng()
     rng.bit_generator.state = ast.literal_eval(payload['raw'])
     return rng
-
-
-def truncate_log(path: Path, iteration: int) -> int:
-    """Drop the log rows after `iteration` (those a killed run wrote after its last checkpoint,
-    which the resumed run writes again), atomically; returns how many were dropped."""
-    if not path.exists():
-        return 0
-    with open(path, newline='') as f:
-        rows = list(csv.DictReader(f))
-    keep = [r for r in rows if int(r['iteration']) <= iteration]
-    if len(keep) == len(rows):
-        return 0
-    import io
-    from opted_sim.atomic import write_text_atomic
-    out = io.StringIO()
-    writer = csv.DictWriter(out, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(keep)
-    write_text_atomic(path, out.getvalue())
-    return len(rows) - len(keep)
-
-
-def write_log_row(path: Path, row: dict):
-    new = not path.exists()
-    with open(path, 'a', newline='') as f:
-        writer = csv.DictWriter(f, fieldnames=list(row))
-        if new:
-            writer.writeheader()
-        writer.writerow(row)

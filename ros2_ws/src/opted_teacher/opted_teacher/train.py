@@ -18,13 +18,13 @@ import torch
 
 from opted_sim.bank import pack_scenes
 from opted_sim.rewards import DenseRouteReward, SparseGoalReward
-from opted_sim.run_folder import pin_settings, save_figure
+from opted_common.run_folder import pin_settings, save_figure
 from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig, Simulator
 from opted_teacher.lambda_labeller import recorded_sim_config
 from opted_teacher.policy import TeacherConfig, load_teacher, save_teacher
-from opted_teacher.ppo import (PPOConfig, PPOTrainer, keep_freed_memory, resolve_device,
-                               truncate_log, write_log_row)
+from opted_common.logs import truncate_log, write_log_row
+from opted_teacher.ppo import PPOConfig, PPOTrainer, keep_freed_memory, resolve_device
 
 SETTINGS = ('scenes', 'kind', 'reward', 'num_envs', 'rollout_steps', 'max_agents', 'max_roads',
             'width', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed', 'init_from',

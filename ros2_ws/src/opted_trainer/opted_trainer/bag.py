@@ -30,7 +30,7 @@ from rosbags.interfaces import Qos
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from opted_sim.paths import repo_root
+from opted_common.paths import repo_root
 
 INTERFACES = 'opted_interfaces'
 

@@ -61,17 +61,17 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 BENCHES: dict[str, tuple[str, str]] = {
-    'sim': ('opted_sim.bench_sim:main', 'simulator agent-steps/s, forks, vs highway-env'),
+    'sim': ('opted_sim.bench:main', 'simulator agent-steps/s, forks, vs highway-env'),
     'scenes': ('opted_sim.scenes.bench:main', 'scene files parsed per second, per format, one core'),
     'render': ('opted_sim.render.bench:main', 'camera frames/s at 256x128 and 512x320, one core'),
-    'mpc': ('opted_sim.control.bench_mpc:main', 'MPC solve time per step, per solver'),
+    'mpc': ('opted_control.bench:main', 'MPC solve time per step, per solver'),
     'ppo': ('opted_teacher.bench:ppo', 'end-to-end PPO environment steps/s'),
     'label': ('opted_teacher.bench:label', 'Lambda labels/s at K = 40'),
     'teacher': ('opted_teacher.bench:teacher',
                 'teacher parameters and forward time per batch of 512, per checkpoint'),
     'iteration': ('opted_trainer.bench:iteration',
                   'one OPTED iteration (32 scenes): collect, label, update seconds'),
-    'graph': ('opted_trainer.bench_graph:main',
+    'graph': ('opted_trainer.ros.bench:main',
               'the ROS graph: lockstep steps/s, per-hop latency, real-time missed deadlines'),
     'student': ('opted_student.bench:main',
                 'camera students: planning latency per step, batch 1, CPU'),

@@ -34,7 +34,7 @@ def policy_from_args(args):
 
 
 def student_policy(args, scenes):
-    from opted_sim.control.mpc import MPCConfig
+    from opted_control.mpc import MPCConfig
     from opted_sim.render.rasterizer import Rasterizer
     from opted_student.driver import CameraStudentDriver
     from opted_student.models import load_student
@@ -79,7 +79,7 @@ def main(argv=None) -> int:
         policy, sim_config = policy_from_args(args)
     sim_config = sim_config.with_events(args.events)
     if args.through_mpc and args.policy != 'student':
-        from opted_sim.control.mpc import MPCConfig
+        from opted_control.mpc import MPCConfig
         from opted_sim.simulator import Simulator
         from opted_teacher.lambda_labeller import Lambda
         from opted_teacher.plan_following import PlanFollowingTeacher

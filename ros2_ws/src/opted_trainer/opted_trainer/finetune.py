@@ -18,11 +18,11 @@ from pathlib import Path
 import torch
 
 from opted_sim.bank import BankConfig, pack_scenes
-from opted_sim.control.mpc import MPCConfig
+from opted_control.mpc import MPCConfig
 from opted_sim.metrics import write_json
-from opted_sim.paths import repo_root
+from opted_common.paths import repo_root
 from opted_sim.render.rasterizer import Rasterizer
-from opted_sim.run_folder import pin_settings, save_figure
+from opted_common.run_folder import pin_settings, save_figure
 from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig, Simulator
 from opted_student.driver import CameraStudentDriver, score_student
@@ -135,7 +135,7 @@ def main(argv=None) -> int:
         write_json(run / 'eval.json', results)
     total = trainer.total_iterations if not args.iterations else min(args.iterations,
                                                                      trainer.total_iterations)
-    from opted_teacher.ppo import write_log_row
+    from opted_common.logs import write_log_row
     from tqdm import tqdm
     bar = tqdm(total=total, initial=trainer.iteration, unit='it', desc=f'{config.method}')
     started = time.perf_counter()

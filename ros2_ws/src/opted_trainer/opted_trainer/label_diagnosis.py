@@ -4,7 +4,7 @@ The student drives its scenes closed loop as OPTED's collection does (render -> 
 step); every visited state is labelled by Lambda, and kept with the student's speed, the
 distance to the route goal at the log's end and whether it lies in the scoring window. The
 table bins the labels by that distance: a teacher that parks on the goal brakes as it nears,
-which a camera student cannot see coming (`checkpoints/teacher-attention/MODEL_CARD.md`).
+which a camera student cannot see coming (`results/teacher-history/README.md`).
 """
 from __future__ import annotations
 

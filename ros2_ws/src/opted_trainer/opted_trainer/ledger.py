@@ -14,8 +14,8 @@ import sys
 import time
 from pathlib import Path
 
-from opted_sim.atomic import write_text_atomic
-from opted_sim.paths import repo_root
+from opted_common.atomic import write_text_atomic
+from opted_common.paths import repo_root
 from opted_sim.scenes.files import file_digest
 
 HEADER = ('# Held-out ledger\n\nOne row per `scripts/opted evaluate` on a set that includes a test '

@@ -20,13 +20,14 @@ states (`recovery_targets`).
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from opted_sim.atomic import write_atomic
+from opted_common.atomic import write_atomic
 from opted_sim.bank import SceneBank
 from opted_sim.metrics import MetricsConfig
 from opted_sim.simulator import SimConfig, Simulator
@@ -231,7 +232,6 @@ def collect(driver: CameraStudentDriver, labeller, bank: SceneBank, rows: np.nda
     on the batching beyond float32 rounding). RoaD's targets are executed: they are made at once.
     Returns one rollout dict per scene (tensors over its labelled steps) and collection stats.
     """
-    import time
     times = driver.times
     sim = Simulator(bank, len(rows), sim_config)
     sim.reset(rows)
@@ -377,6 +377,45 @@ def decoder_loss(model, config: OptedConfig):
     return model.plan_loss if config.decoder_loss == 'plan_l1' else model.loss
 
 
+class DecoderLearner:
+    """The learning half of an OPTED run, one implementation for the in-process loop
+    (`OptedTrainer`, `opted finetune`) and the trainer node: the optimiser, the FIFO buffer, the
+    minibatch RNG, the update count, the update cadence (`due`) and their checkpoint state."""
+
+    def __init__(self, model, config: OptedConfig):
+        self.model, self.config = model, config
+        self.optimiser = decoder_optimiser(model, config)
+        self.buffer = RolloutBuffer(config.buffer_rollouts, buffer_fields(config))
+        self.rng = np.random.default_rng(config.seed)
+        self.iteration = 0
+
+    def due(self, episodes: int, last: int | None = None) -> bool:
+        """Whether an update follows the `episodes`-th training episode: after every
+        `scenes_per_iteration` of them, and after the run's `last`."""
+        return episodes % self.config.scenes_per_iteration == 0 or episodes == last
+
+    def update(self) -> dict:
+        """`updates_per_iteration` decoder steps on the buffer; the update's figures."""
+        t0 = time.perf_counter()
+        losses = update(self.model, self.optimiser, self.buffer, self.config, self.rng)
+        seconds = time.perf_counter() - t0
+        self.iteration += 1
+        return {'iteration': self.iteration, 'loss_first': losses[0], 'loss_last': losses[-1],
+                'update_s': seconds, 'buffer_rollouts': len(self.buffer),
+                'buffer_states': self.buffer.states}
+
+    def state_dict(self) -> dict:
+        """Tensors and RNG state (the update count is the caller's: its checkpoints keep it)."""
+        return {'model': self.model.state_dict(), 'optimiser': self.optimiser.state_dict(),
+                'buffer': self.buffer.state_dict(), 'rng': self.rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict):
+        self.model.load_state_dict(state['model'])
+        self.optimiser.load_state_dict(state['optimiser'])
+        self.buffer.load_state_dict(state['buffer'])
+        self.rng.bit_generator.state = state['rng']
+
+
 class OptedTrainer:
     """Iterations over the training scenes (shuffled per epoch, seeded); resumable."""
 
@@ -384,46 +423,44 @@ class OptedTrainer:
                  config: OptedConfig, sim_config: SimConfig = SimConfig()):
         self.model, self.driver, self.labeller, self.bank = model, driver, labeller, bank
         self.config, self.sim_config = config, sim_config
-        self.optimiser = decoder_optimiser(model, config)
-        self.buffer = RolloutBuffer(config.buffer_rollouts, buffer_fields(config))
-        self.rng = np.random.default_rng(config.seed)
-        self.iteration, self.episodes = 0, 0
+        self.learner = DecoderLearner(model, config)
+        self.episodes = 0
         self.schedule = episode_schedule(bank.num_scenes, config.epochs, config.seed)
+
+    @property
+    def buffer(self) -> RolloutBuffer:
+        return self.learner.buffer
+
+    @property
+    def iteration(self) -> int:
+        return self.learner.iteration
 
     @property
     def total_iterations(self) -> int:
         return -(-len(self.schedule) // self.config.scenes_per_iteration)
 
     def train_iteration(self) -> dict:
-        import time
         k = self.config.scenes_per_iteration
         rows = self.schedule[self.iteration * k:(self.iteration + 1) * k]
         rollouts, stats = collect(self.driver, self.labeller, self.bank, rows, self.config,
                                   self.sim_config)
         for r in rollouts:
             self.buffer.add(r)
-        t0 = time.perf_counter()
-        losses = update(self.model, self.optimiser, self.buffer, self.config, self.rng)
-        stats['update_s'] = time.perf_counter() - t0
-        self.iteration += 1
+        done = self.learner.update()
         self.episodes += len(rows)
-        return {'iteration': self.iteration, 'episodes': self.episodes, **stats,
-                'loss_first': losses[0], 'loss_last': losses[-1],
-                'buffer_rollouts': len(self.buffer), 'buffer_states': self.buffer.states}
+        return {'iteration': done['iteration'], 'episodes': self.episodes, **stats,
+                'update_s': done['update_s'], 'loss_first': done['loss_first'],
+                'loss_last': done['loss_last'], 'buffer_rollouts': done['buffer_rollouts'],
+                'buffer_states': done['buffer_states']}
 
     def save(self, path: Path):
         write_atomic(path, lambda f: torch.save({
-            'model': self.model.state_dict(), 'optimiser': self.optimiser.state_dict(),
-            'buffer': self.buffer.state_dict(), 'iteration': self.iteration,
-            'episodes': self.episodes, 'rng': self.rng.bit_generator.state,
+            **self.learner.state_dict(), 'iteration': self.iteration, 'episodes': self.episodes,
             'config': dataclasses.asdict(self.config)}, f))
 
     def restore(self, path: Path):
         state = torch.load(path, map_location='cpu', weights_only=True)
         if {**IMPLIED_CONFIG, **state['config']} != dataclasses.asdict(self.config):
             raise ValueError(f'{path}: the run was started with another OptedConfig')
-        self.model.load_state_dict(state['model'])
-        self.optimiser.load_state_dict(state['optimiser'])
-        self.buffer.load_state_dict(state['buffer'])
-        self.iteration, self.episodes = state['iteration'], state['episodes']
-        self.rng.bit_generator.state = state['rng']
+        self.learner.load_state_dict(state)
+        self.learner.iteration, self.episodes = state['iteration'], state['episodes']

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from opted_sim.bank import SceneBank
-from opted_sim.control.mpc import MPCConfig
+from opted_control.mpc import MPCConfig
 from opted_sim.simulator import SimConfig, Simulator
 from opted_student.models import weighted_l1
 from opted_student.vector_waypoint import VectorWaypointDriver, VectorWaypointStudent

@@ -1,7 +1,7 @@
 """RasterConfig: every setting of the camera rasterizer (scene geometry, look, randomisation).
 
 Flat scalar and tuple fields only, so the same dataclass feeds the command line and the ROS
-parameters (`opted_sim.ros.params.declare_config`). Colours are sRGB 0..255 triples.
+parameters (`opted_common.ros.params.declare_config`). Colours are sRGB 0..255 triples.
 """
 from __future__ import annotations
 

@@ -56,16 +56,16 @@ from opted_sim.dynamics import STEER
 from opted_sim.metrics import AT_FAULT_COLLISIONS
 from opted_sim.render.camera import CameraSpec, camera_info, check_rig
 from opted_sim.render.rasterizer import Rasterizer
-from opted_sim.ros.lifecycle import run_node
+from opted_common.ros.lifecycle import run_node
 from opted_sim.ros.log_replay_source import scene_state_message
-from opted_sim.ros.params import declare_config
-from opted_sim.ros.sync import LOCKSTEP_QOS, stamp_ns
-from opted_sim.ros.vehicle_topics import vehicle_messages
+from opted_common.ros.params import declare_config
+from opted_common.ros.sync import LOCKSTEP_QOS, stamp_ns
+from opted_common.ros.vehicle_topics import vehicle_messages
 from opted_sim.scenes.model import Scene
 from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig, Simulator
 # The route planner's command lives with the student's observation; the simulator stands in for
-# the route planner, so it computes it (see the README's graph section).
+# the route planner, so it computes it (see docs/graph.md).
 from opted_sim.navigation import CommandConfig, navigation_command
 
 

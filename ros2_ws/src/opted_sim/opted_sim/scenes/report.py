@@ -68,7 +68,7 @@ def format_summary(summary: dict) -> str:
 def sheet(scenes: list[Scene], count: int, path: Path, size_px: int = 320) -> list[str]:
     """Write a PNG of `count` evenly spaced episodes; returns their scene ids."""
     import cv2
-    from opted_sim.atomic import write_atomic
+    from opted_common.atomic import write_atomic
     from opted_sim.dynamics import VehicleParams, centre_to_rear_axle
     from opted_sim.render.camera import CameraSpec
     from opted_sim.render.contact_sheet import bird_eye_view

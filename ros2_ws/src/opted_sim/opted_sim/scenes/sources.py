@@ -31,7 +31,7 @@ import logging
 import os
 from pathlib import Path
 
-from opted_sim.paths import repo_root
+from opted_common.paths import repo_root
 from opted_sim.scenes import splits
 from opted_sim.scenes.files import FORMATS, SceneCache, is_scene_file_name, load_scene_file
 from opted_sim.scenes.model import NoEgoError, Scene, SceneFormatError

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from opted_sim.atomic import write_atomic
-from opted_sim.paths import repo_root
+from opted_common.atomic import write_atomic
+from opted_common.paths import repo_root
 from opted_sim.scenes.model import AgentLogs, RoadGraph, Scene, SceneFormatError, TrafficLights
 
 FORMAT_VERSION = 1

@@ -30,8 +30,8 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
 
-from opted_sim.ros.lifecycle import run_node
-from opted_sim.ros.params import declare_config
+from opted_common.ros.lifecycle import run_node
+from opted_common.ros.params import declare_config
 from opted_teacher.labeller import (
     ConstantAccelerationLabeller, Labeller, LabelRequestError, StudentStates, UnknownSceneError,
     validate_times,

@@ -54,12 +54,12 @@ from rclpy.signals import SignalHandlerOptions
 
 from opted_sim import metrics
 from opted_sim.closed_loop import evaluate
-from opted_sim.paths import repo_root
-from opted_sim.ros import network
-from opted_sim.run_folder import pin_settings
-from opted_sim.ros.controller_node import ControllerNode
+from opted_common.paths import repo_root
+from opted_common.ros import network
+from opted_common.run_folder import pin_settings
+from opted_control.ros.controller_node import ControllerNode
 from opted_sim.ros.sim_node import SimNode
-from opted_sim.ros.sync import LOCKSTEP_QOS
+from opted_common.ros.sync import LOCKSTEP_QOS
 from opted_sim.scenes.model import Scene
 from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig

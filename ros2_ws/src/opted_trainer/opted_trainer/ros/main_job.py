@@ -30,9 +30,9 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from opted_sim import metrics
-from opted_sim.atomic import write_text_atomic
-from opted_sim.paths import repo_root
-from opted_sim.run_folder import save_figure
+from opted_common.atomic import write_text_atomic
+from opted_common.paths import repo_root
+from opted_common.run_folder import save_figure
 
 REPO = repo_root()
 DEFAULT_STUDENT = REPO / 'checkpoints' / 'student-ltf' / 'student.pt'

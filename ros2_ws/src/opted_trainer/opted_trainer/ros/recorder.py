@@ -29,8 +29,8 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from opted_sim.ros.lifecycle import run_node
-from opted_sim.ros.params import declare_config
+from opted_common.ros.lifecycle import run_node
+from opted_common.ros.params import declare_config
 from opted_trainer.bag import BagWriter
 
 DEFAULT_TOPICS = ('/clock', '/sim/output/odometry', '/student/output/plan',

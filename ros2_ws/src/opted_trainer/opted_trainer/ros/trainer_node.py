@@ -1,8 +1,9 @@
 """Trainer node (`/trainer`): OPTED fine-tuning of the student's decoder from the driving graph.
 
 The node only pairs, converts and schedules; the learning is the pure core in
-`opted_trainer.opted` (RolloutBuffer, `episode_rollout`, `logged_targets`, `update`,
-`buffer_loss`), exactly what `opted finetune` runs in process.
+`opted_trainer.opted` (`DecoderLearner`: the buffer, the update and its cadence, their checkpoint
+state; `episode_rollout`, `logged_targets`, `buffer_loss`), exactly what `opted finetune` runs in
+process.
 
 Pairing. Per state the trainer takes three messages with the same header stamp (StampSync):
 the student's `StudentSample` (backbone latent, speed, acceleration, command and plan it used),
@@ -107,18 +108,18 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from std_msgs.msg import String
 
-from opted_sim.atomic import write_atomic, write_text_atomic
-from opted_sim.paths import repo_root
-from opted_sim.ros.lifecycle import run_node
-from opted_sim.ros.params import declare_config
-from opted_sim.ros.sync import LATCHED_INPUT_QOS, LATCHED_QOS, LOCKSTEP_QOS, StampSync
+from opted_common.atomic import write_atomic, write_text_atomic
+from opted_common.paths import repo_root
+from opted_common.ros.lifecycle import run_node
+from opted_common.ros.params import declare_config
+from opted_common.ros.sync import LATCHED_INPUT_QOS, LATCHED_QOS, LOCKSTEP_QOS, StampSync
 from opted_sim.scenes.model import Scene
 from opted_student.models import (
     architecture_json, decoder_state_bytes, load_student, save_student, sha256_hex,
 )
 from opted_trainer.opted import (
-    OptedConfig, RolloutBuffer, buffer_loss, decoder_optimiser, episode_rollout, logged_targets,
-    rollouts_loss, update,
+    DecoderLearner, OptedConfig, RolloutBuffer, buffer_loss, episode_rollout, logged_targets,
+    rollouts_loss,
 )
 
 MODES = ('train', 'eval')
@@ -256,9 +257,7 @@ class TrainerNode(Node):
             self.run_dir.mkdir(parents=True, exist_ok=True)
         self.model, _ = load_student(self.settings.checkpoint)
         self.times = np.asarray(self.model.config.times, np.float64)
-        self.optimiser = decoder_optimiser(self.model, self.config)
-        self.buffer = RolloutBuffer(self.config.buffer_rollouts)
-        self.rng = np.random.default_rng(self.config.seed)
+        self.learner = DecoderLearner(self.model, self.config)   # optimiser, buffer, RNG, updates
         self.bank = self.sim = None
         if self.config.method in ('bc', 'road'):
             self._load_bank(scenes)
@@ -296,7 +295,6 @@ class TrainerNode(Node):
         self.episodes_finished = 0
         self.episodes_trained = 0
         self.trained = dict.fromkeys(self.groups, 0)  # training episodes finished per group
-        self.iteration = 0
         self.weights_published = 0
         self.published: dict[str, int] = {}   # sha256 -> version, of the weights published
         self.weights_sha256 = ''              # ... the latest
@@ -314,6 +312,19 @@ class TrainerNode(Node):
             + (f', run folder {self.run_dir}' if self.run_dir else '')
             + (f', resumed after {self.episodes_finished} episodes ({self.iteration} updates)'
                if self.resumed else ''))
+
+    @property
+    def buffer(self) -> RolloutBuffer:
+        return self.learner.buffer
+
+    @property
+    def iteration(self) -> int:
+        """Updates so far (the decoder weights' version)."""
+        return self.learner.iteration
+
+    @iteration.setter
+    def iteration(self, value: int):
+        self.learner.iteration = value
 
     def _load_bank(self, scenes):
         from opted_sim.bank import pack_scenes
@@ -590,13 +601,12 @@ class TrainerNode(Node):
                                       'episode': ep.number})
             self.episodes_trained += 1
             self.trained[ep.group] += 1
-            if self.episodes_trained % self.config.scenes_per_iteration == 0 or \
-                    self.episodes_trained == self.settings.episodes:
+            if self.learner.due(self.episodes_trained, self.settings.episodes):
                 stats.update(self._update())
         self.history.append(stats)
         self.episodes_finished += 1
         if self.run_dir is not None:
-            from opted_teacher.ppo import write_log_row
+            from opted_common.logs import write_log_row
             write_log_row(self.run_dir / 'log.csv', stats)
             self._save()
         self.episode_pub.publish(String(data=json.dumps(stats)))
@@ -610,16 +620,13 @@ class TrainerNode(Node):
 
     def _update(self) -> dict:
         before = buffer_loss(self.model, self.buffer, self.config)
-        started = time.perf_counter()
-        losses = update(self.model, self.optimiser, self.buffer, self.config, self.rng)
-        seconds = time.perf_counter() - started
-        self.iteration += 1
+        done = self.learner.update()
         after = buffer_loss(self.model, self.buffer, self.config)
         self.publish_weights()
-        return {'iteration': self.iteration, 'loss_first': losses[0], 'loss_last': losses[-1],
-                'buffer_loss_before': before, 'buffer_loss_after': after,
-                'update_s': round(seconds, 3), 'buffer_rollouts': len(self.buffer),
-                'buffer_states': self.buffer.states}
+        return {'iteration': done['iteration'], 'loss_first': done['loss_first'],
+                'loss_last': done['loss_last'], 'buffer_loss_before': before,
+                'buffer_loss_after': after, 'update_s': round(done['update_s'], 3),
+                'buffer_rollouts': done['buffer_rollouts'], 'buffer_states': done['buffer_states']}
 
     def publish_weights(self):
         """Save the student to `<run_dir>/student.pt` and send every group's student the decoder
@@ -644,9 +651,8 @@ class TrainerNode(Node):
                 **{f'opted.{k}': v for k, v in dataclasses.asdict(self.config).items()}}
 
     def _save(self):
-        state = {'settings': self._settings(), 'model': self.model.state_dict(),
-                 'optimiser': self.optimiser.state_dict(), 'buffer': self.buffer.state_dict(),
-                 'rng': self.rng.bit_generator.state, 'torch_rng': torch.get_rng_state(),
+        state = {'settings': self._settings(), **self.learner.state_dict(),
+                 'torch_rng': torch.get_rng_state(),
                  'history': self.history, 'trained': self.trained, 'counters': {
                      k: getattr(self, k) for k in self.COUNTERS}}
         write_atomic(self.run_dir / STATE_FILE, lambda f: torch.save(state, f))
@@ -657,10 +663,7 @@ class TrainerNode(Node):
             if state['settings'].get(key) != value:
                 raise ValueError(f"{path}: the run was started with {key}="
                                  f"{state['settings'].get(key)!r}, not {value!r}")
-        self.model.load_state_dict(state['model'])
-        self.optimiser.load_state_dict(state['optimiser'])
-        self.buffer.load_state_dict(state['buffer'])
-        self.rng.bit_generator.state = state['rng']
+        self.learner.load_state_dict(state)
         torch.set_rng_state(state['torch_rng'])
         self.history = list(state['history'])
         self.trained = dict(state['trained'])

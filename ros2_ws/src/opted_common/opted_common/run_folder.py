@@ -7,7 +7,7 @@ import os
 import sys
 from pathlib import Path
 
-from opted_sim.atomic import write_atomic, write_text_atomic
+from opted_common.atomic import write_atomic, write_text_atomic
 
 
 def pin_settings(run: str | os.PathLike, settings: dict, prog: str,

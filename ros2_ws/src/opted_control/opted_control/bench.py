@@ -16,8 +16,8 @@ import time
 
 import numpy as np
 
-from opted_sim.control import tracking
-from opted_sim.control.mpc import MPCConfig, TrackingMPC
+from opted_control import tracking
+from opted_control.mpc import MPCConfig, TrackingMPC
 
 RUNS = {  # JSON key prefix -> (solver, friction circle)
     'fast': ('fatrop', False),

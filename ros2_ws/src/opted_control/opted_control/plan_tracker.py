@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from opted_sim.control.mpc import MPCConfig, PlanError, TrackingMPC
+from opted_control.mpc import MPCConfig, PlanError, TrackingMPC
 from opted_sim.simulator import Simulator
 
 

@@ -96,7 +96,7 @@ def init(config: NetworkConfig = NetworkConfig(), **kwargs) -> dict:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group(
-        'network', 'DDS discovery (default: this machine only; see opted_sim/ros/network.py)')
+        'network', 'DDS discovery (default: this machine only; see opted_common/ros/network.py)')
     group.add_argument('--discovery', choices=sorted(RANGES), default=None,
                        help='discovery range (default: ROS_AUTOMATIC_DISCOVERY_RANGE, else '
                             'localhost); subnet lets graphs on other machines join')

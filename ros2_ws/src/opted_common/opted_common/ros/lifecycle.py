@@ -7,7 +7,7 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
-from opted_sim.ros import network
+from opted_common.ros import network
 
 
 def run_node(make_node: Callable[[], Node], args=None) -> int:

@@ -39,8 +39,8 @@ import numba
 import numpy as np
 
 from opted_sim import dynamics
-from opted_sim.control import vehicle
-from opted_sim.control.vehicle import DynamicBicycleParams
+from opted_control import vehicle
+from opted_control.vehicle import DynamicBicycleParams
 from opted_sim.dynamics import VehicleParams
 
 GRAVITY = 9.81  # m/s^2
@@ -70,7 +70,7 @@ class MPCConfig:
 
     model: str = field(default='kinematic', metadata={
         'doc': "prediction model, must match the executor: 'kinematic' (opted_sim.dynamics) or "
-               "'dynamic' (AlpaSim's dynamic bicycle, opted_sim.control.vehicle)"})
+               "'dynamic' (AlpaSim's dynamic bicycle, opted_control.vehicle)"})
     solver: str = field(default='fatrop', metadata={
         'doc': "'fatrop' (interior point exploiting the OCP structure: the fast route) or "
                "'ipopt' (general sparse interior point, AlpaSim's nonlinear MPC)"})

@@ -34,7 +34,7 @@ def configure() -> Path | None:
     returns it, or None where NUMBA_CACHE_DIR was set or the repository cannot be written."""
     if os.environ.get('NUMBA_CACHE_DIR'):
         return None
-    from opted_sim.paths import repo_root
+    from opted_common.paths import repo_root
     try:
         root = repo_root() / 'cache' / 'numba'
         folder = root / source_digest(Path(__file__).resolve().parents[2])

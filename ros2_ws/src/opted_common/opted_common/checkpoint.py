@@ -9,7 +9,7 @@ import zipfile
 
 import torch
 
-from opted_sim.atomic import write_atomic
+from opted_common.atomic import write_atomic
 
 
 def save_checkpoint(path, fmt: str, model: torch.nn.Module, extra: dict | None = None):

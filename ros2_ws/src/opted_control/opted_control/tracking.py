@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from opted_sim import dynamics
-from opted_sim.control import vehicle
-from opted_sim.control.mpc import MPCResult, TrackingMPC, to_plan_frame
+from opted_control import vehicle
+from opted_control.mpc import MPCResult, TrackingMPC, to_plan_frame
 
 # Waypoint times of the plans cut from a trajectory: 10 waypoints over 5 s, as waypoint
 # students emit them.

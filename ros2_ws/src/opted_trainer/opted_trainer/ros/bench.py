@@ -56,7 +56,7 @@ def _summary(values_s: list[float]) -> dict[str, float]:
 
 
 def _instrument(graph) -> PublishTimes:
-    from opted_sim.ros.sync import stamp_ns
+    from opted_common.ros.sync import stamp_ns
     times = PublishTimes()
     times.hook('state', graph.sim.clock_pub, lambda m: stamp_ns(m.clock))
     times.hook('image', graph.sim.image_pubs[0], lambda m: stamp_ns(m.header.stamp))
@@ -84,7 +84,7 @@ def hop_latencies(times: PublishTimes, dt_ns: int) -> dict[str, dict[str, float]
 
 def _run(checkpoint, scenes, scene_index, sim_parameters=(), steps=None):
     import rclpy
-    from opted_sim.ros import network
+    from opted_common.ros import network
     from opted_trainer.ros.graph import DrivingGraph
     context = rclpy.Context()
     network.init(context=context)

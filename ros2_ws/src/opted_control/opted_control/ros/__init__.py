@@ -1,0 +1,1 @@
+"""The controller node: the only module of this package that imports rclpy or message types."""
