@@ -814,6 +814,33 @@ def test_a_teacher_trained_with_its_goal_past_the_log_end_labels_with_it(tmp_pat
                        '--num-envs', '4', '--rollout-steps', '4', '--threads', '1']) == 2
 
 
+def test_reward_weights_from_the_command_line_train_and_are_recorded(tmp_path, capsys):
+    """train-teacher --reward-w-collision sets DenseRouteReward's weight (the flag generated from
+    the dataclass), records the reward in the checkpoint, pins it in the run folder, and refuses
+    a weight the chosen reward does not have."""
+    from opted_sim.rewards import DenseRouteReward
+    from opted_teacher import train
+    from opted_teacher.policy import load_teacher
+    base = ['--scenes', 'gen:target:2', '--iterations', '1', '--num-envs', '4',
+            '--rollout-steps', '4', '--threads', '1']
+    run = tmp_path / 'run'
+    assert train.main(['--run-dir', str(run), *base, '--reward-w-collision', '2.0',
+                       '--no-reward-penalize-rear']) == 0
+    recorded = load_teacher(run / 'teacher.pt')[1]['reward_config']
+    assert recorded == {**dataclasses.asdict(DenseRouteReward()), 'w_collision': 2.0}
+    default = tmp_path / 'default'
+    assert train.main(['--run-dir', str(default), *base]) == 0
+    assert load_teacher(default / 'teacher.pt')[1]['reward_config'] == dataclasses.asdict(
+        DenseRouteReward())
+    # resuming with another weight is refused: the weights are pinned
+    capsys.readouterr()
+    assert train.main(['--run-dir', str(run), *base, '--iterations', '2']) == 2
+    assert 'was started with reward_overrides=' in capsys.readouterr().err
+    assert train.main(['--run-dir', str(tmp_path / 'lane'), *base, '--reward', 'sparse',
+                       '--reward-lane-distance-m', '1.0']) == 2
+    assert 'SparseGoalReward (--reward sparse) has no such weight' in capsys.readouterr().err
+
+
 def test_bench_label_prints_its_rate_as_the_last_json_line(capsys):
     import json
     from opted_teacher.bench import label

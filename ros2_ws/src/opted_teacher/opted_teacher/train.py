@@ -23,21 +23,28 @@ from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig, Simulator
 from opted_teacher.lambda_labeller import recorded_sim_config
 from opted_teacher.policy import TeacherConfig, load_teacher, save_teacher
+from opted_common.config_flags import add_config_flags, config_values
 from opted_common.logs import truncate_log, write_log_row
 from opted_teacher.ppo import PPOConfig, PPOTrainer, keep_freed_memory, resolve_device
 
+# SimConfig fields set from the command line (their flags generated from the dataclass)
+SIM_FLAGS = ('goal_beyond_end_m', 'long_scene_s', 'goal_observation', 'view_fov_deg',
+             'route_tokens', 'route_spacing_m')
+# the weights of both rewards, each a --reward-<name> flag
+REWARD_FIELDS = tuple(dict.fromkeys(f.name for r in (DenseRouteReward, SparseGoalReward)
+                                    for f in dataclasses.fields(r)))
 SETTINGS = ('scenes', 'kind', 'reward', 'num_envs', 'rollout_steps', 'max_agents', 'max_roads',
             'width', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed', 'init_from',
             'bc_init_epochs', 'bptt_steps', 'random_start_s', 'bc_coef', 'bc_scenes',
             'perturb_fraction', 'perturb_lateral_m', 'perturb_yaw_rad', 'goal_beyond_end_m',
             'anneal_lr', 'long_scene_s', 'goal_observation', 'view_fov_deg', 'route_tokens',
-            'route_spacing_m')
+            'route_spacing_m', 'reward_overrides')
 # the settings of runs recorded before the settings existed
 IMPLIED = {'bptt_steps': 1, 'random_start_s': 0.0, 'bc_coef': 0.0, 'bc_scenes': '',
            'perturb_fraction': 0.0, 'perturb_lateral_m': 3.0, 'perturb_yaw_rad': 0.25,
            'goal_beyond_end_m': 0.0, 'anneal_lr': False, 'long_scene_s': SimConfig.long_scene_s,
            'goal_observation': SimConfig.goal_observation, 'view_fov_deg': SimConfig.view_fov_deg,
-           'route_tokens': 0, 'route_spacing_m': SimConfig.route_spacing_m}
+           'route_tokens': 0, 'route_spacing_m': SimConfig.route_spacing_m, 'reward_overrides': {}}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -82,41 +89,39 @@ def build_parser() -> argparse.ArgumentParser:
                    help='m, largest sideways move of a perturbed start')
     p.add_argument('--perturb-yaw-rad', type=float, default=0.25,
                    help='rad, largest turn of a perturbed start')
-    p.add_argument('--goal-beyond-end-m', type=float, default=0.0,
-                   help="SimConfig.goal_beyond_end_m: a route goal at the log's end moved this "
-                        'far past it, so the goal no longer says where the human stopped and '
-                        'the teacher has no place to park (recorded in the checkpoint; Lambda '
-                        'and evaluate use it)')
-    p.add_argument('--long-scene-s', type=float, default=SimConfig.long_scene_s,
-                   help='SimConfig.long_scene_s: scenes longer than this have a route goal the log '
-                        'position 4 s ahead, resampled every 4 s (the paper\'s camera-domain '
-                        'teacher, on 20 s scenes); shorter ones one goal, the log\'s end (its '
-                        'WOMD setting). 0: every scene resamples. Recorded in the checkpoint; '
-                        'Lambda and evaluate use it')
-    p.add_argument('--goal-observation', choices=SimConfig.GOAL_OBSERVATIONS,
-                   default=SimConfig.goal_observation,
-                   help="SimConfig.goal_observation: 'command' puts the camera students' "
-                        'navigation command where the route goal was in the observation, so the '
-                        'teacher reads no more of the route than they do (the goal stays in the '
-                        'reward). Recorded in the checkpoint; Lambda and evaluate use it')
-    p.add_argument('--view-fov-deg', type=float, default=SimConfig.view_fov_deg,
-                   help='SimConfig.view_fov_deg: the teacher observes only the partners and road '
-                        "segments within this angle ahead of the camera students' front camera "
-                        '(90: what that camera sees); 360: all round. Recorded in the checkpoint; '
-                        'Lambda and evaluate use it')
-    p.add_argument('--route-tokens', type=int, default=SimConfig.route_tokens,
-                   help='SimConfig.route_tokens: the logged route ahead as this many road tokens '
-                        '(privileged), every --route-spacing-m m along it from the ego, in the ego '
-                        "frame and masked past the route's end; 0: the goal point alone. Recorded "
-                        'in the checkpoint; Lambda and evaluate use it')
-    p.add_argument('--route-spacing-m', type=float, default=SimConfig.route_spacing_m,
-                   help='SimConfig.route_spacing_m: m between route tokens')
+    sim = p.add_argument_group(
+        'simulator (SimConfig)', 'recorded in the checkpoint: Lambda, evaluate and the benches '
+        'drive the teacher with them')
+    add_config_flags(sim, SimConfig, SIM_FLAGS,
+                     choices={'goal_observation': SimConfig.GOAL_OBSERVATIONS})
+    reward = p.add_argument_group(
+        'reward (DenseRouteReward for --reward dense, SparseGoalReward for sparse)',
+        "unset: the reward's own default; the weights are recorded in the checkpoint "
+        '(reward_config) and pinned in the run folder')
+    for name in REWARD_FIELDS:
+        owner = DenseRouteReward if name in DenseRouteReward.__dataclass_fields__ else \
+            SparseGoalReward
+        add_config_flags(reward, owner, [name], prefix='reward_', unset_default=True)
     p.add_argument('--checkpoint-every', type=int, default=10, help='iterations')
     p.add_argument('--threads', type=int, default=2, help='torch threads')
     p.add_argument('--device', default='auto',
                    help="where the network trains: 'auto' (CUDA where torch sees a GPU, else "
                         "the CPU), 'cpu' or 'cuda[:N]'; the simulator runs on the CPU")
     return p
+
+
+def reward_overrides(args, reward_type) -> dict | str:
+    """The --reward-* weights given, for `reward_type`; or why one does not apply to it."""
+    given = {}
+    for name in REWARD_FIELDS:
+        value = getattr(args, 'reward_' + name)
+        if value is None:
+            continue
+        if name not in reward_type.__dataclass_fields__:
+            return (f"--reward-{name.replace('_', '-')}: {reward_type.__name__} (--reward "
+                    f'{args.reward}) has no such weight')
+        given[name] = value
+    return given
 
 
 def plot_curve(log_path: Path, png: Path):
@@ -181,6 +186,11 @@ def main(argv=None) -> int:
     run = args.run_dir
     if not args.bc_coef:
         args.bc_scenes = ''            # not used: not pinned either
+    reward_type = DenseRouteReward if args.reward == 'dense' else SparseGoalReward
+    args.reward_overrides = reward_overrides(args, reward_type)
+    if isinstance(args.reward_overrides, str):
+        print(f'train-teacher: {args.reward_overrides}', file=sys.stderr)
+        return 2
     settings = {k: getattr(args, k) for k in SETTINGS}
     if not pin_settings(run, settings, 'train-teacher', IMPLIED):
         return 2
@@ -191,18 +201,14 @@ def main(argv=None) -> int:
         print(f'train-teacher: --device: {exc}', file=sys.stderr)
         return 2
     sim_config = SimConfig(max_agents=args.max_agents, max_roads=args.max_roads,
-                           goal_beyond_end_m=args.goal_beyond_end_m,
-                           long_scene_s=args.long_scene_s,
-                           goal_observation=args.goal_observation,
-                           view_fov_deg=args.view_fov_deg, route_tokens=args.route_tokens,
-                           route_spacing_m=args.route_spacing_m)
+                           **config_values(args, SimConfig, SIM_FLAGS))
     scenes = load_scene_set(args.scenes, progress=True)
     bank = pack_scenes(scenes, sim_config.bank_config())
     # The bank holds everything the run reads; the scene objects would stay in memory for the
     # whole run (about 0.2 GB per 1,000 generated scenes, beside the bank's 0.65 GB of arrays).
     del scenes
     sim = Simulator(bank, args.num_envs, sim_config)
-    reward = DenseRouteReward() if args.reward == 'dense' else SparseGoalReward()
+    reward = reward_type(**args.reward_overrides)
     trainer = PPOTrainer(sim, reward, PPOConfig(
         num_envs=args.num_envs, rollout_steps=args.rollout_steps, lr=args.lr, epochs=args.epochs,
         minibatches=args.minibatches, entropy_coef=args.entropy_coef, seed=args.seed,
@@ -240,7 +246,7 @@ def main(argv=None) -> int:
         del obs, actions
         trainer.reset_envs(np.arange(args.num_envs))
     extra = {'sim_config': recorded_sim_config(sim_config), 'trained_on': args.scenes,
-             'reward': args.reward}
+             'reward': args.reward, 'reward_config': dataclasses.asdict(reward)}
     from tqdm import tqdm
     bar = tqdm(total=args.iterations, initial=trainer.iteration, unit='it', desc='ppo')
     started = time.perf_counter()

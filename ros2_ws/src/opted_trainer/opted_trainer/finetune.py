@@ -20,6 +20,7 @@ import torch
 from opted_sim.bank import BankConfig, pack_scenes
 from opted_control.mpc import MPCConfig
 from opted_sim.metrics import write_json
+from opted_common.config_flags import add_config_flags, config_values
 from opted_common.paths import repo_root
 from opted_sim.render.rasterizer import Rasterizer
 from opted_common.run_folder import pin_settings, save_figure
@@ -66,18 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--threads', type=int, default=1,
                    help='torch threads (1: the networks of the loop run small batches; a second '
                         'thread gains little and, while the other core is busy, costs ~10x)')
-    defaults = OptedConfig()
-    for name in CONFIG_FLAGS:
-        f = next(x for x in dataclasses.fields(OptedConfig) if x.name == name)
-        if isinstance(getattr(defaults, name), bool):     # --x / --no-x, whatever the default
-            p.add_argument('--' + name.replace('_', '-'), action=argparse.BooleanOptionalAction,
-                           default=getattr(defaults, name), help=f.metadata.get('doc'))
-            continue
-        p.add_argument('--' + name.replace('_', '-'), type=type(getattr(defaults, name)),
-                       default=getattr(defaults, name), help=f.metadata.get('doc'),
-                       **({'choices': METHODS} if name == 'method' else
-                          {'choices': LABEL_WINDOWS} if name == 'label_window' else
-                          {'choices': DECODER_LOSSES} if name == 'decoder_loss' else {}))
+    add_config_flags(p, OptedConfig, CONFIG_FLAGS, choices={
+        'method': METHODS, 'label_window': LABEL_WINDOWS, 'decoder_loss': DECODER_LOSSES})
     return p
 
 
@@ -108,7 +99,7 @@ def plot_curve(log: Path, png: Path):
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     torch.set_num_threads(args.threads)
-    config = OptedConfig(**{k: getattr(args, k) for k in CONFIG_FLAGS})
+    config = OptedConfig(**config_values(args, OptedConfig, CONFIG_FLAGS))
     run = args.run_dir
     settings = {'student': str(args.student), 'teacher': str(args.teacher), 'scenes': args.scenes,
                 'friction_circle': args.friction_circle, **dataclasses.asdict(config)}

@@ -54,6 +54,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from opted_sim import metrics
 from opted_sim.closed_loop import evaluate
+from opted_common.config_flags import add_config_flags, config_values
 from opted_common.paths import repo_root
 from opted_common.ros import network
 from opted_common.run_folder import pin_settings
@@ -661,12 +662,7 @@ def main(argv=None) -> int:
                        help="start only this group's nodes and serve the graph that drives it "
                             '(give the run\'s --train, --checkpoint, --scenes, --eval-scenes)')
     network.add_arguments(parser)
-    defaults = OptedConfig()
-    for name in TRAIN_FLAGS:
-        f = next(x for x in dataclasses.fields(OptedConfig) if x.name == name)
-        default = GRAPH_DEFAULTS.get(name, getattr(defaults, name))
-        train.add_argument('--' + name.replace('_', '-'), type=type(default), default=default,
-                           help=f.metadata.get('doc'))
+    add_config_flags(train, OptedConfig, TRAIN_FLAGS, defaults=GRAPH_DEFAULTS)
     args = parser.parse_args(argv)
     if args.scenes is None:
         args.scenes = 'womd:train' if args.train or args.worker_group is not None else 'womd:test'
@@ -729,7 +725,7 @@ GRAPH_DEFAULTS: dict = {}
 def train_main(args, bag_topics) -> int:
     """`opted graph --train`: episodes over the scenes with the trainer in the loop; re-running
     with the same --run-dir and settings resumes (a larger --episodes goes on further)."""
-    config = OptedConfig(method=args.train, **{k: getattr(args, k) for k in TRAIN_FLAGS})
+    config = OptedConfig(method=args.train, **config_values(args, OptedConfig, TRAIN_FLAGS))
     run = args.run_dir or REPO / 'runs' / f'graph-{args.train}'
     if args.groups < 1:
         raise SystemExit(f'opted graph: --groups {args.groups}; at least one worker group')
