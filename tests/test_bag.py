@@ -18,6 +18,8 @@ import pytest
 
 from helpers import interrupt_graph_while_driving, small_student, torch_threads
 
+from opted_common import json_io
+
 pytestmark = pytest.mark.ros
 
 SCENES = 'womd:test'
@@ -168,7 +170,7 @@ def test_replay_reproduces_the_metrics_the_graph_computed(drive, tmp_path, capsy
     video = cv2.VideoCapture(str(result.files['video']))
     assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == STEPS + 1
     video.release()
-    saved = metrics.read_json(result.files['metrics'])
+    saved = json_io.read_json(result.files['metrics'])
     assert saved['metrics'] == pytest.approx(drive.scores, abs=1e-9, nan_ok=True)
 
     # The command prints the graph's table, digit for digit.

@@ -38,7 +38,7 @@ def _rows(run):
 
 def test_graph_training_stopped_after_one_episode_resumes_to_the_same_run(
         checkpoint, tmp_path, monkeypatch, capsys):
-    from opted_sim.metrics import read_json
+    from opted_common.json_io import read_json
     from opted_student.models import load_student
     monkeypatch.setenv('OPTED_CACHE_DIR', str(tmp_path / 'cache'))
     straight, stopped = tmp_path / 'straight', tmp_path / 'stopped'

@@ -7,10 +7,11 @@ import stat
 import numpy as np
 import pytest
 
+from opted_common.json_io import read_json, write_json
 from opted_sim.metrics import (
     CollisionKind, EpisodeBatch, MetricsConfig, ade, aggregate, aggregate_over_seeds, body_jerk,
     evaluate_scenes, jerk_wasserstein, km_per_infraction, latency_summary, markdown_table,
-    project_onto_route, read_json, write_json)
+    project_onto_route)
 
 # A straight 100 m logged route along +x, one vertex per metre.
 ROUTE_100M = np.stack([np.arange(101.0), np.zeros(101)], axis=1)
@@ -375,7 +376,6 @@ def test_evaluate_writes_its_tables_under_a_name_with_a_dot(tmp_path, capsys):
 
 def test_evaluate_drops_the_corridor_condition_on_request(tmp_path):
     """--corridor-m inf (the paper's WOMD figures) is recorded with the metrics it produced."""
-    from opted_sim.metrics import read_json
     from opted_trainer.evaluate import main
     out = tmp_path / 'log'
     assert main(['--policy', 'log', '--scenes', 'gen:target:2:5', '--out', str(out),
@@ -387,7 +387,6 @@ def test_evaluate_drops_the_corridor_condition_on_request(tmp_path):
 
 def test_evaluate_with_pufferdrive_event_rules_records_them(tmp_path, monkeypatch):
     """--events pufferdrive (the paper's WOMD setting) drives with those rules and says so."""
-    from opted_sim.metrics import read_json
     from opted_trainer import evaluate
     driven_with = []
     real_drive = evaluate.drive

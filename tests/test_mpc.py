@@ -410,6 +410,13 @@ def test_bench_prints_the_figures_as_its_last_line():
     out = subprocess.run([sys.executable, '-m', 'opted_control.bench', '--steps', '2'],
                          capture_output=True, text=True, timeout=120, check=True).stdout
     figures = json.loads(out.strip().splitlines()[-1])
-    for key in ('fast_median_ms', 'fast_p95_ms', 'ipopt_median_ms', 'ipopt_p95_ms'):
-        assert figures[key] > 0.0
-    assert figures['fast_problems'] == 24 and figures['fast_success_rate'] == 1.0
+    runs = sorted({key.rsplit('_median_ms', 1)[0] for key in figures if key.endswith('_median_ms')})
+    assert 'fast' in runs and 'ipopt' in runs
+    for run in runs:
+        # 12 scenarios x 2 steps, each timed once; the order statistics of one sample of times
+        assert figures[f'{run}_problems'] == 24
+        assert 0.0 < figures[f'{run}_median_ms'] <= figures[f'{run}_p95_ms'] <= \
+            figures[f'{run}_max_ms']
+        assert figures[f'{run}_iterations_median'] >= 1
+        assert figures[f'{run}_cpu_per_step_ms'] > 0.0
+    assert figures['fast_success_rate'] == 1.0 and figures['ipopt_success_rate'] == 1.0

@@ -567,20 +567,6 @@ def test_evaluator_speed_error_hand_computed_and_refused_for_ltf(generated, monk
         evaluator.speed_error(build_student(ltf_config(**SMALL)))
 
 
-def test_pin_settings_keeps_older_runs_resumable_and_refuses_a_changed_setting(tmp_path, capsys):
-    from opted_common.run_folder import pin_settings
-    run = tmp_path / 'run'
-    run.mkdir()
-    (run / 'args.json').write_text('{"student": "vavam", "lr": 0.0005}')   # before ground_texture
-    implied = {'ground_texture': 0.0}
-    assert pin_settings(run, {'student': 'vavam', 'lr': 0.0005, 'ground_texture': 0.0}, 'p',
-                        implied)
-    assert not pin_settings(run, {'student': 'vavam', 'lr': 0.0005, 'ground_texture': 0.15}, 'p',
-                            implied)
-    assert 'ground_texture=0.0, not 0.15' in capsys.readouterr().err
-    assert not pin_settings(run, {'student': 'vavam', 'lr': 0.001}, 'p', implied)
-
-
 def test_pretrain_student_vavam_defaults_to_odometry_on_a_textured_road_and_resumes(tmp_path,
                                                                                       capsys):
     from opted_student.bc import main

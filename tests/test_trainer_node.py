@@ -15,6 +15,8 @@ import torch
 
 from helpers import log_replay_labeller, small_student, torch_threads, two_hand_scenes
 
+from opted_common import json_io
+
 pytestmark = pytest.mark.ros
 
 STEPS = 31                 # hand scenes of 3 s: 30 states to label and the last (done) one
@@ -364,7 +366,6 @@ def test_main_job_fine_tunes_through_the_graph_and_its_bag_replays_the_scores(tm
     """`scripts/opted demo` on a tiny budget: shipped student and teacher, 2 real training
     episodes, scored through the graph before and after and in process; the multi-episode bag
     alone gives the graph's before / after scores again."""
-    from opted_sim import metrics
     from opted_trainer.replay import replay_run
     from opted_trainer.ros.main_job import main
     out = tmp_path / 'demo'
@@ -378,11 +379,11 @@ def test_main_job_fine_tunes_through_the_graph_and_its_bag_replays_the_scores(tm
     summary = (out / 'summary.md').read_text()
     assert 'Training episodes: 2' in summary and 'decoder updates: 2' in summary
     assert summary.count('| + OPTED |') == 3           # graph, training and held-out tables
-    scored = metrics.read_json(out / 'scores.json')
+    scored = json_io.read_json(out / 'scores.json')
     assert set(scored) == {'womd:train:2', 'womd:test:1'}
     assert all(set(v) == {'base', '+ OPTED'} for v in scored.values())
     # In process and through the graph, the base student scores the same on the same scenes.
-    graph = metrics.read_json(out / 'eval.json')
+    graph = json_io.read_json(out / 'eval.json')
     # (base: equal to 1e-9; fine-tuned: measured 3e-7 apart, a float32-level difference in the
     # decoder's plans that was not traced further)
     for name, key, tol in (('base', 'before', 1e-9), ('+ OPTED', 'after', 1e-5)):
@@ -406,7 +407,7 @@ def test_main_job_fine_tunes_through_the_graph_and_its_bag_replays_the_scores(tm
     assert (out / 'bag-2').is_dir()
     assert {p.name: p.stat().st_size for p in (out / 'bag').iterdir()} == bag_files
     assert (out / 'log.csv').read_text() == log_rows           # no episode driven again
-    rescored = metrics.read_json(out / 'scores.json')
+    rescored = json_io.read_json(out / 'scores.json')
     for spec, methods in scored.items():
         for name, result in methods.items():
             assert rescored[spec][name]['scene_score'] == pytest.approx(

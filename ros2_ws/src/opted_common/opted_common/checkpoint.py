@@ -3,10 +3,12 @@ atomically, read with `torch.load(weights_only=True)`. The teacher, camera-stude
 vectorized-waypoint-student formats all go through these two functions."""
 from __future__ import annotations
 
+import ast
 import dataclasses
 import pickle
 import zipfile
 
+import numpy as np
 import torch
 
 from opted_common.atomic import write_atomic
@@ -42,3 +44,16 @@ def load_payload(path, fmt: str, noun: str) -> dict:
     if not isinstance(payload, dict) or payload.get('format') != fmt:
         raise ValueError(f"{path}: not an OPTED {noun} checkpoint (field 'format')")
     return payload
+
+
+def rng_to_payload(rng: np.random.Generator) -> dict:
+    """A numpy Generator's state as a checkpoint entry that loads with `weights_only`."""
+    # PCG64's state holds 128-bit integers: keep its repr (a plain string loads weights_only).
+    return {'raw': repr(rng.bit_generator.state)}
+
+
+def rng_from_payload(payload: dict) -> np.random.Generator:
+    """The Generator `rng_to_payload` saved."""
+    rng = np.random.default_rng()
+    rng.bit_generator.state = ast.literal_eval(payload['raw'])
+    return rng

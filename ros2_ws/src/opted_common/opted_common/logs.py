@@ -19,12 +19,17 @@ def truncate_log(path: Path, iteration: int) -> int:
     keep = [r for r in rows if int(r['iteration']) <= iteration]
     if len(keep) == len(rows):
         return 0
-    out = io.StringIO()
-    writer = csv.DictWriter(out, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(keep)
-    write_text_atomic(path, out.getvalue())
+    rewrite_log(path, keep, list(rows[0]))
     return len(rows) - len(keep)
+
+
+def rewrite_log(path: Path, rows: list[dict], fieldnames: list[str]):
+    """Write the CSV log at `path` anew, atomically: the header, then `rows`."""
+    out = io.StringIO()
+    writer = csv.DictWriter(out, fieldnames=fieldnames)
+    writer.writeheader()
+    writer.writerows(rows)
+    write_text_atomic(path, out.getvalue())
 
 
 def write_log_row(path: Path, row: dict):

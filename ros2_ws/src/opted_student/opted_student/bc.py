@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from opted_common.run_folder import pin_settings, save_figure
 from opted_sim.bank import pack_scenes
 from opted_sim.render.rasterizer import Rasterizer
-from opted_common.run_folder import pin_settings, save_figure
 from opted_sim.scenes.sources import load_scene_set
 from opted_student.data import LogSamples, ade, constant_velocity
 from opted_student.models import (build_student, ltf_config, measurements_to_tensors,

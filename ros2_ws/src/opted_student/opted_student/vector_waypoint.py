@@ -21,11 +21,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from opted_sim.bank import BankConfig, SceneBank, pack_scenes
 from opted_common.checkpoint import load_payload, save_checkpoint
-from opted_sim.closed_loop import drive, evaluate
 from opted_control.mpc import MPCConfig
 from opted_control.plan_tracker import PlanTracker
+from opted_sim.bank import BankConfig, SceneBank, pack_scenes
+from opted_sim.closed_loop import drive, evaluate
 from opted_sim.kernels import SPEED_SCALE
 from opted_sim.simulator import SimConfig, Simulator
 from opted_student.data import ade, constant_velocity, logged_continuation

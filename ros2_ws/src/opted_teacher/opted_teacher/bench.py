@@ -9,15 +9,16 @@ import time
 import numpy as np
 import torch
 
-from opted_sim.bank import pack_scenes
 from opted_common.paths import repo_root
+from opted_common.runtime import keep_freed_memory, resolve_device
+from opted_common.timing import median_ms
+from opted_sim.bank import pack_scenes
 from opted_sim.rewards import DenseRouteReward
 from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig, Simulator
-from opted_common.timing import median_ms
 from opted_teacher.lambda_labeller import Lambda, TorchTeacher, teacher_sim_config
 from opted_teacher.policy import TeacherConfig, build_teacher, load_teacher
-from opted_teacher.ppo import PPOConfig, PPOTrainer, keep_freed_memory, resolve_device
+from opted_teacher.ppo import PPOConfig, PPOTrainer
 
 SHIPPED_TEACHER = repo_root() / 'checkpoints' / 'teacher-attention' / 'teacher.pt'
 BASELINE_TEACHERS = (repo_root() / 'checkpoints' / 'teacher-lstm-sparse' / 'teacher.pt',
@@ -124,15 +125,21 @@ def label(argv=None) -> int:
     times = 0.5 * np.arange(1, 9)
     labeller.label(scenes, steps, ego, times)
     start = time.perf_counter()
+    labelled = 0
     for _ in range(args.rounds):
-        labeller.label(scenes, steps, ego, times)
-    rate = args.batch * args.rounds / (time.perf_counter() - start)
+        out = labeller.label(scenes, steps, ego, times)
+        labelled += len(out.waypoints)
+    rate = labelled / (time.perf_counter() - start)
     workers = labeller._parts(args.batch)
-    print(f'Lambda, K = 40 (4 s), batch {args.batch}, {workers} worker thread(s) '
-          f'({args.threads} torch threads if 1): {rate:,.0f} labels/s')
-    print(json.dumps({'labels_per_s_k40': round(rate), 'teacher': args.teacher,
-                      'max_agents': sim.config.max_agents, 'max_roads': sim.config.max_roads,
-                      'batch': args.batch, 'workers': workers, 'threads': args.threads}))
+    print(f'Lambda, K = {labeller.horizon_steps} ({labeller.max_horizon_s:g} s), batch '
+          f'{args.batch}, {workers} worker thread(s) ({args.threads} torch threads if 1): '
+          f'{rate:,.0f} labels/s')
+    print(json.dumps({'labels_per_s_k40': round(rate), 'horizon_steps': out.rollout.shape[1] - 1,
+                      'labels': labelled, 'waypoints': int(out.waypoints.shape[1]),
+                      'valid_fraction': round(float(out.valid.mean()), 4),
+                      'teacher': args.teacher, 'max_agents': sim.config.max_agents,
+                      'max_roads': sim.config.max_roads, 'batch': args.batch, 'workers': workers,
+                      'threads': args.threads}))
     return 0
 
 

@@ -20,6 +20,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from opted_common.checkpoint import rng_from_payload, rng_to_payload
 from opted_sim.simulator import SimState, Simulator
 from opted_teacher.inference import AttentionInference
 from opted_teacher.policy import (
@@ -106,39 +107,6 @@ def gae(rewards, values, next_values, episode_end, gamma: float, lam: float):
     return adv, adv + values
 
 
-def keep_freed_memory():
-    """Process-wide: glibc's malloc keeps freed memory (up to 1 GiB at the top of the heap) for
-    reuse and serves blocks below 32 MiB from the heap. PPO's update frees and allocates
-    activations of a few MiB on every pass (`PPOTrainer.pass_rows`); with glibc's default, adaptive
-    thresholds many come back as fresh pages (~100k page faults, ~20 % of an update on one core).
-    Call it from a training process's entry point; a no-op where the C library is not glibc."""
-    import ctypes
-    try:
-        libc = ctypes.CDLL('libc.so.6')
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
-        return
-    m_trim_threshold, m_mmap_threshold = -1, -3          # <malloc.h>
-    mallopt(m_mmap_threshold, 32 << 20)
-    mallopt(m_trim_threshold, 1 << 30)
-
-
-def resolve_device(name: str) -> torch.device:
-    """'auto': CUDA where torch sees a GPU, else the CPU; otherwise the named torch device
-    (ValueError naming it where it is malformed or torch sees no GPU for it)."""
-    if name == 'auto':
-        return torch.device('cuda' if torch.cuda.is_available() else 'cpu')
-    try:
-        device = torch.device(name)
-    except RuntimeError as exc:
-        raise ValueError(f"device '{name}': not a torch device ({exc})") from exc
-    if device.type == 'cuda' and not torch.cuda.is_available():
-        raise ValueError(f"device '{name}': torch sees no CUDA GPU here")
-    if device.type not in ('cpu', 'cuda'):
-        raise ValueError(f"device '{name}': only 'cpu' and 'cuda' are supported")
-    return device
-
-
 def obs_to_torch(obs) -> dict:
     return {'ego': torch.from_numpy(obs.ego), 'agents': torch.from_numpy(obs.agents),
             'agent_mask': torch.from_numpy(obs.agent_mask),
@@ -169,7 +137,7 @@ class PPOTrainer:
 
     reward_fn maps Measurements -> (N,) rewards (opted_sim.rewards). Recurrent baselines keep
     their state per env; it is reset with the episode. device: where the network is trained
-    ('cpu', or e.g. 'cuda'; `resolve_device`). The simulator and the rollout's buffers stay on
+    ('cpu', or e.g. 'cuda'; `opted_common.runtime.resolve_device`). The simulator and the rollout's buffers stay on
     the CPU; on another device the rollout's forward runs the module there, one batch per step,
     and the update moves the rollout there once.
     """
@@ -440,7 +408,7 @@ class PPOTrainer:
         """`chunk`, or by default: in torch's token paths (`policy.CrossAttention.folded`, the
         PufferDrive baseline) a pass over 2,048 rows allocates activations of 33 MiB, which malloc
         maps fresh from the system every time (page faults: ~1.5x the update's time), while those
-        of 512 rows stay below 32 MiB, reused from the heap (`keep_freed_memory`): 512. The CPU
+        of 512 rows stay below 32 MiB, reused from the heap (`opted_common.runtime.keep_freed_memory`): 512. The CPU
         update of the attention teacher runs its fused token kernels (`_shards`, `policy`), which
         keep no token activations, and a whole minibatch per pass is faster there (update
         0.35-0.37 against 0.38-0.42 s for 1,024 rows): 2,048. Off the CPU: a whole minibatch."""
@@ -589,7 +557,7 @@ class PPOTrainer:
             'ppo_config': dataclasses.asdict(self.config),
             'optimiser': self.optimiser.state_dict(), 'iteration': self.iteration,
             'env_steps': self.env_steps, 'torch_rng': torch.get_rng_state(),
-            'numpy_rng': _rng_to_tensors(self.rng),
+            'numpy_rng': rng_to_payload(self.rng),
             'sim_state': {f.name: torch.from_numpy(np.ascontiguousarray(getattr(st, f.name)))
                           for f in dataclasses.fields(SimState)},
             'episode_return': torch.from_numpy(self.episode_return.copy()),
@@ -616,7 +584,7 @@ class PPOTrainer:
         self.optimiser.load_state_dict(optimiser)
         self.iteration, self.env_steps = int(payload['iteration']), int(payload['env_steps'])
         torch.set_rng_state(payload['torch_rng'])
-        self.rng = _rng_from_tensors(payload['numpy_rng'])
+        self.rng = rng_from_payload(payload['numpy_rng'])
         for name, value in payload['sim_state'].items():
             getattr(self.sim.state, name)[...] = value.numpy()
         self.sim.refresh()
@@ -624,15 +592,3 @@ class PPOTrainer:
         self.state = tuple(s.to(self.device) for s in payload['recurrent_state']) \
             if payload['recurrent_state'] else None
         self.finished_returns = payload['finished_returns'].tolist()
-
-
-def _rng_to_tensors(rng: np.random.Generator) -> dict:
-    # PCG64's state holds 128-bit integers: keep its repr (a plain string loads weights_only).
-    return {'raw': repr(rng.bit_generator.state)}
-
-
-def _rng_from_tensors(payload: dict) -> np.random.Generator:
-    import ast
-    rng = np.random.default_rng()
-    rng.bit_generator.state = ast.literal_eval(payload['raw'])
-    return rng

@@ -16,16 +16,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from opted_common.config_flags import add_config_flags, config_values
+from opted_common.logs import truncate_log, write_log_row
+from opted_common.run_folder import pin_settings, save_figure
+from opted_common.runtime import keep_freed_memory, resolve_device
 from opted_sim.bank import pack_scenes
 from opted_sim.rewards import DenseRouteReward, SparseGoalReward
-from opted_common.run_folder import pin_settings, save_figure
 from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig, Simulator
 from opted_teacher.lambda_labeller import recorded_sim_config
 from opted_teacher.policy import TeacherConfig, load_teacher, save_teacher
-from opted_common.config_flags import add_config_flags, config_values
-from opted_common.logs import truncate_log, write_log_row
-from opted_teacher.ppo import PPOConfig, PPOTrainer, keep_freed_memory, resolve_device
+from opted_teacher.ppo import PPOConfig, PPOTrainer
 
 # SimConfig fields set from the command line (their flags generated from the dataclass)
 SIM_FLAGS = ('goal_beyond_end_m', 'long_scene_s', 'goal_observation', 'view_fov_deg',

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import torch
 
+from opted_common import json_io
 from opted_sim import metrics
 from opted_sim.bank import pack_scenes
 from opted_sim.closed_loop import drive, evaluate
@@ -106,7 +107,7 @@ def main(argv=None) -> int:
         print(f'test split scored: a row was added to {ledger.ledger_path()}')
     if args.out:
         # <out>.json, appended: with_suffix would cut a name with a dot ('teacher-hr-0.1-...')
-        metrics.write_json(Path(f'{args.out}.json'), {'policy': name, 'scenes': args.scenes,
+        json_io.write_json(Path(f'{args.out}.json'), {'policy': name, 'scenes': args.scenes,
                                                      'corridor_m': args.corridor_m,
                                                      'events': args.events,
                                                      'metrics': result})

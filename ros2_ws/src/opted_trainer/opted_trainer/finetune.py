@@ -17,13 +17,13 @@ from pathlib import Path
 
 import torch
 
-from opted_sim.bank import BankConfig, pack_scenes
-from opted_control.mpc import MPCConfig
-from opted_sim.metrics import write_json
 from opted_common.config_flags import add_config_flags, config_values
+from opted_common.json_io import write_json
 from opted_common.paths import repo_root
-from opted_sim.render.rasterizer import Rasterizer
 from opted_common.run_folder import pin_settings, save_figure
+from opted_control.mpc import MPCConfig
+from opted_sim.bank import BankConfig, pack_scenes
+from opted_sim.render.rasterizer import Rasterizer
 from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig, Simulator
 from opted_student.driver import CameraStudentDriver, score_student

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from opted_common import json_io
 from opted_sim import metrics
 from opted_sim.bank import pack_scenes
 from opted_sim.closed_loop import evaluate
@@ -157,7 +158,7 @@ def replay_run(bag_path: str | Path | Bag, scenes: str | None = None,
             k: float(v) for k, v in scored.items() if isinstance(v, (int, float))}}
     if out is not None:
         Path(out).mkdir(parents=True, exist_ok=True)
-        metrics.write_json(Path(out) / 'metrics.json', result)
+        json_io.write_json(Path(out) / 'metrics.json', result)
     return result
 
 
@@ -220,7 +221,7 @@ def replay(bag_path: str | Path | Bag, out: str | Path | None = None, scenes: st
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         result.files['metrics'] = out / 'metrics.json'
-        metrics.write_json(result.files['metrics'], {
+        json_io.write_json(result.files['metrics'], {
             'bag': str(bag.path), 'scene_id': scene.scene_id, 'states': recording.steps,
             'complete': bag.complete, 'warnings': bag.warnings, 'metrics': result.metrics,
             'not_scored': result.not_scored or None, 'relabel': result.relabel})

@@ -24,12 +24,12 @@ from nav_msgs.msg import Odometry
 from opted_interfaces.msg import ControlCommand, SteeringReport, WaypointPlan
 from rclpy.node import Node
 
-from opted_control.mpc import ControlStatus, MPCConfig, PlanError, TrackingMPC, to_plan_frame
-from opted_sim.dynamics import STEER, VehicleParams
 from opted_common.ros.lifecycle import run_node
 from opted_common.ros.params import declare_config
 from opted_common.ros.sync import LOCKSTEP_QOS, StampSync, stamp_ns, time_from_ns
 from opted_common.ros.vehicle_topics import BASE_LINK, read_vehicle_state
+from opted_control.mpc import ControlStatus, MPCConfig, PlanError, TrackingMPC, to_plan_frame
+from opted_sim.dynamics import STEER, VehicleParams
 
 # Vehicle states kept for plans still to come (10 s at 10 Hz).
 _STATE_HISTORY = 100

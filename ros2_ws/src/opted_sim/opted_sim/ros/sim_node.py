@@ -51,16 +51,16 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
+from opted_common.ros.lifecycle import run_node
+from opted_common.ros.params import declare_config
+from opted_common.ros.sync import LOCKSTEP_QOS, stamp_ns
+from opted_common.ros.vehicle_topics import vehicle_messages
 from opted_sim.bank import pack_scenes
 from opted_sim.dynamics import STEER
 from opted_sim.metrics import AT_FAULT_COLLISIONS
 from opted_sim.render.camera import CameraSpec, camera_info, check_rig
 from opted_sim.render.rasterizer import Rasterizer
-from opted_common.ros.lifecycle import run_node
 from opted_sim.ros.log_replay_source import scene_state_message
-from opted_common.ros.params import declare_config
-from opted_common.ros.sync import LOCKSTEP_QOS, stamp_ns
-from opted_common.ros.vehicle_topics import vehicle_messages
 from opted_sim.scenes.model import Scene
 from opted_sim.scenes.sources import load_scene_set
 from opted_sim.simulator import SimConfig, Simulator

@@ -40,13 +40,13 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
 from opted_common.paths import repo_root
-from opted_sim.render.camera import CameraSpec
 from opted_common.ros.lifecycle import run_node
 from opted_common.ros.params import declare_config
 from opted_common.ros.sync import (
     LATCHED_INPUT_QOS, LATCHED_QOS, LOCKSTEP_QOS, StampSync, time_from_ns,
 )
 from opted_common.ros.vehicle_topics import BASE_LINK, read_speed_accel
+from opted_sim.render.camera import CameraSpec
 from opted_student.models import load_decoder_bytes, load_student, measurements_to_tensors
 from opted_student.observation import CameraObservation, Command, FrameHistory
 

@@ -8,21 +8,16 @@ import sys
 import time
 from pathlib import Path
 
+from opted_common import json_io
 from opted_common.atomic import write_text_atomic
 from opted_common.paths import repo_root
 from opted_sim import metrics
 
 
 REPO = repo_root()
-
-
 STUDENTS = {'ltf': REPO / 'checkpoints' / 'student-ltf' / 'student.pt',
             'vavam': REPO / 'checkpoints' / 'student-vavam' / 'student.pt'}
-
-
 METHODS = ('base', 'bc', 'road', 'opted')
-
-
 SHIPPED_TEACHER = REPO / 'checkpoints' / 'teacher-attention' / 'teacher.pt'   # the labeller
 
 
@@ -45,7 +40,7 @@ def write_table(out: str, title: str, argv, name: str, rows: dict, started: floa
             f'{wall:.0f} s (2 CPU cores)  \n{notes}\n\n{table}')
     (REPO / 'results').mkdir(exist_ok=True)
     write_text_atomic(REPO / 'results' / f'{out}.md', text)
-    metrics.write_json(REPO / 'results' / f'{out}.json',
+    json_io.write_json(REPO / 'results' / f'{out}.json',
                        {'command': command, 'commit': commit(), 'wall_s': wall, 'rows': rows})
     print(text)
 

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import torch
 
+from opted_common import json_io
 from opted_common.atomic import write_text_atomic
 from opted_common.run_folder import save_figure
-from opted_sim import metrics
 from opted_sim.bank import pack_scenes
 from opted_trainer.experiments.common import REPO, SHIPPED_TEACHER, commit
 from opted_trainer.experiments.vectorized import (action_opted, rlft_trainer, score_action_policy,
@@ -51,9 +51,9 @@ def sample_efficiency(argv=None) -> int:
     from opted_sim.scenes.sources import load_scene_set
     from opted_teacher.lambda_labeller import teacher_sim_config
     from opted_teacher.policy import load_teacher
-    from opted_teacher.ppo import keep_freed_memory
+    from opted_common.runtime import keep_freed_memory
     torch.set_num_threads(1)
-    keep_freed_memory()     # RLFT runs PPO updates (see ppo.keep_freed_memory)
+    keep_freed_memory()     # RLFT runs PPO updates (see opted_common.runtime.keep_freed_memory)
     started = time.perf_counter()
     refused = vector_study_teacher(args.teacher)
     if refused:
@@ -111,7 +111,7 @@ def sample_efficiency(argv=None) -> int:
     lines.append(f'\n![curve]({args.out}.png)\n')
     text = '\n'.join(lines) + '\n'
     write_text_atomic(REPO / 'results' / f'{args.out}.md', text)
-    metrics.write_json(REPO / 'results' / f'{args.out}.json', {
+    json_io.write_json(REPO / 'results' / f'{args.out}.json', {
         'command': command, 'commit': commit(), 'wall_s': wall, 'teacher_score': teacher_score,
         'bc_student_score': base_score, 'opted': opted_curve, 'rlft': rlft_curve,
         'episodes_to_95pct': reach})

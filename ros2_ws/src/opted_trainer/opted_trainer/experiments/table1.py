@@ -9,6 +9,7 @@ import time
 
 import torch
 
+from opted_common import json_io
 from opted_common.atomic import write_text_atomic
 from opted_sim import metrics
 from opted_sim.bank import pack_scenes
@@ -103,7 +104,7 @@ def table1(argv=None) -> int:
                     model, _ = load_student(run / 'student.pt')
                 result = evaluate_student(model, renderer, args.eval_scenes, args.pretrain_scenes)
                 run.mkdir(parents=True, exist_ok=True)
-                metrics.write_json(done, result)
+                json_io.write_json(done, result)
                 per_seed.append(result)
                 print(f"{student} {method} seed {seed}: scene score {result['scene_score']:.3f}")
             name = f"{student.upper()} {'base' if method == 'base' else '+ ' + method.upper()}"
@@ -138,7 +139,7 @@ def table1(argv=None) -> int:
               f'over {args.seeds} training seeds (base: one deterministic evaluation).\n\n')
     (REPO / 'results').mkdir(exist_ok=True)
     write_text_atomic(REPO / 'results' / f'{args.out}.md', header + table)
-    metrics.write_json(REPO / 'results' / f'{args.out}.json',
+    json_io.write_json(REPO / 'results' / f'{args.out}.json',
                        {'command': command, 'commit': commit(), 'wall_s': wall, 'rows': raw})
     print(header + table)
     return 0

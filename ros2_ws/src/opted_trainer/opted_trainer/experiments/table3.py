@@ -12,6 +12,7 @@ from pathlib import Path
 
 import torch
 
+from opted_common import json_io
 from opted_common.atomic import write_text_atomic
 from opted_sim import metrics
 from opted_sim.bank import pack_scenes
@@ -55,7 +56,7 @@ def table3(argv=None) -> int:
     from opted_teacher.lambda_labeller import teacher_sim_config
     from opted_teacher.policy import load_teacher, save_teacher
     from opted_common.run_folder import pin_settings
-    from opted_teacher.ppo import keep_freed_memory
+    from opted_common.runtime import keep_freed_memory
     from opted_student.vector_waypoint import (load_waypoint_student, save_waypoint_student,
                                                score_waypoint_student)
     waypoint_path = Path(args.waypoint_student) if args.waypoint_student else None
@@ -193,7 +194,7 @@ def table3(argv=None) -> int:
                 for spec in missing:
                     result[spec] = score(model.eval(), eval_banks[spec], sim_config,
                                          metrics_config)
-                metrics.write_json(done, result)
+                json_io.write_json(done, result)
                 made = json.loads((run / 'made.json').read_text()) if (run / 'made.json').exists() \
                     else []
                 made.append({'commit': commit(), 'specs': missing,
@@ -232,7 +233,7 @@ def table3(argv=None) -> int:
     text = ''.join(parts)
     args.results_dir.mkdir(parents=True, exist_ok=True)
     write_text_atomic(args.results_dir / f'{args.out}.md', text)
-    metrics.write_json(args.results_dir / f'{args.out}.json',
+    json_io.write_json(args.results_dir / f'{args.out}.json',
                        {'command': command, 'commit': commit(), 'wall_s': wall, 'rows': raw,
                         'rows_made_by': made_by})
     print(text)

@@ -23,11 +23,7 @@ def vector_study_teacher(path) -> str | None:
 TEACHERS = {'attention + dense (ours)': SHIPPED_TEACHER,
             'LSTM + sparse': REPO / 'checkpoints' / 'teacher-lstm-sparse' / 'teacher.pt',
             'LSTM + dense': REPO / 'checkpoints' / 'teacher-lstm-dense' / 'teacher.pt'}
-
-
 WAYPOINT_STUDENT = REPO / 'checkpoints' / 'student-vector-waypoint' / 'student.pt'
-
-
 TABLE3_COLUMNS = tuple(c for c in metrics.TABLE_COLUMNS if c.key in (
     'scene_score', 'km_per_infraction', 'collision_at_fault_rate', 'offroad_rate', 'progress',
     'jerk_w1_lon_mps3', 'jerk_w1_lat_mps3'))

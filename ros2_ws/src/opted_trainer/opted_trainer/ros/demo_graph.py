@@ -18,8 +18,8 @@ from opted_interfaces.srv import LabelState
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
-from opted_sim.bank import pack_scenes
 from opted_common.ros import network
+from opted_sim.bank import pack_scenes
 from opted_sim.ros.log_replay_source import LogReplaySource
 from opted_sim.scenes.sources import REPO, WOMD_DIR
 from opted_sim.scenes.womd import load_womd_file

@@ -29,10 +29,11 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
-from opted_sim import metrics
+from opted_common import json_io
 from opted_common.atomic import write_text_atomic
 from opted_common.paths import repo_root
 from opted_common.run_folder import save_figure
+from opted_sim import metrics
 
 REPO = repo_root()
 DEFAULT_STUDENT = REPO / 'checkpoints' / 'student-ltf' / 'student.pt'
@@ -222,7 +223,7 @@ def main(argv=None) -> int:
             return 1
         table = {}
         if args.graph_eval:
-            scores = metrics.read_json(out / 'eval.json')
+            scores = json_io.read_json(out / 'eval.json')
             table[f'{args.graph_eval}, through the graph'] = {
                 'base': scores['before'], '+ OPTED': scores['after']}
         tuned = {'+ OPTED': out / 'student.pt'}
@@ -237,7 +238,7 @@ def main(argv=None) -> int:
             after = later[spec].get() if spec in later else here[spec]
             scored[spec] = {**base[spec].get(), **after}
             table[f'{title.capitalize()} ({spec}), in process'] = scored[spec]
-    metrics.write_json(out / 'scores.json', scored)
+    json_io.write_json(out / 'scores.json', scored)
     plot_curve(rows, out / 'curve.png')
     plot_scores(table, out / 'scores.png')
     text = summary_markdown('scripts/opted demo ' + ' '.join(argv), table, rows,

@@ -1,97 +1,37 @@
 """Trainer node (`/trainer`): OPTED fine-tuning of the student's decoder from the driving graph.
 
-The node only pairs, converts and schedules; the learning is the pure core in
-`opted_trainer.opted` (`DecoderLearner`: the buffer, the update and its cadence, their checkpoint
-state; `episode_rollout`, `logged_targets`, `buffer_loss`), exactly what `opted finetune` runs in
-process.
+The node pairs, converts and schedules; the learning is `opted_trainer.opted`'s (DecoderLearner,
+`episode_rollout`, `logged_targets`), what `opted finetune` runs in process. The full behaviour,
+topics and parameters: docs/graph.md ("OPTED through the graph", "... worker groups"). In short:
 
-Pairing. Per state the trainer takes three messages with the same header stamp (StampSync):
-the student's `StudentSample` (backbone latent, speed, acceleration, command and plan it used),
-the simulator's `SceneState` (scene_id, log step, ego: the state to label) and its
-`EpisodeStatus` (done). In lockstep each topic arrives in order, so the triples complete in step
-order; a stamp seen before in the episode is a repeat (ignored); a stamp older than the last
-starts a new episode. Every state but the done one (the log's last, which takes no command)
-becomes one buffer entry, as in `opted.collect`.
+- Pairing: per state, the student's `StudentSample`, the simulator's `SceneState` and its
+  `EpisodeStatus` with the same header stamp (StampSync), in step order; a stamp seen before in
+  the episode is a repeat, an older one starts a new episode. Every state but the done one
+  becomes one buffer entry, as in `opted.collect`.
+- Labels: `opted` asks the teacher's LabelStates service (batched: a call once `label_batch`
+  states wait, their episode ended or the oldest waited `label_wait_s`; asynchronous; a call
+  unanswered after `label_timeout_s` is sent again, and while the service is gone the requests
+  wait: no pair is lost; a refused state is kept with no valid waypoint, `unlabelled`). `bc` /
+  `road`: the logged continuation (`opted.logged_targets`); RoaD's recovery on `~/output/plan`.
+- Episodes: an ended episode whose labels are all in joins the buffer (mode `train`); the
+  learner's cadence (`DecoderLearner.due`) runs an update, the student is saved to
+  `<run_dir>/student.pt` and the decoder is published as bytes on `~/output/decoder_weights`
+  (DecoderWeights, latched); each group's student echoes the sha256 it loaded
+  (`decoder_weights_loaded`, latched, counted once per group and publication; `weights_pending`
+  until all have the latest). Mode `eval`: metrics only. Every finished episode goes to
+  `~/output/episode` (JSON) and a row of `<run_dir>/log.csv`.
+- Worker groups (`groups`, named by opted_trainer.ros.worker_groups): inputs, pairing and
+  episodes per group; one buffer (rollouts tagged by group, scene, episode) and one weights topic.
+- Resuming: `<run_dir>/checkpoint.pt`, saved atomically after every episode; a trainer started
+  on it continues (same checkpoint, groups, `opted.*`, else refused by name), log.csv rewritten.
 
-Labels. `opted`: the trainer asks the teacher's LabelStates service for the states (waypoint_times
-= the student's, `allow_partial`: near the log's end the waypoints the teacher could not reach
-come back invalid and get no loss weight), several states per call so Lambda labels them in one
-batch: a call goes out once `label_batch` states wait, their episode has ended, or the oldest
-waited `label_wait_s`. Calls are asynchronous: driving never waits for a label. A call not
-answered within `label_timeout_s` (wall time) is dropped and its states sent again, and
-while the service is gone (teacher stopped or restarted) the requests wait and go out once it
-is back: no pair is lost. A label the service refuses (unknown scene, invalid state) is kept
-with every waypoint invalid and counted as `unlabelled`. `bc` / `road`: the target is the
-logged continuation from the scene bank (`opted.logged_targets`; RoaD's recovery for `road`),
-computed at once; no service.
-
-Episodes. When an episode's done state has come and all its labels are in, its rollout goes
-into the RolloutBuffer (`mode` train; the mode in force when the episode began counts); every
-`opted.scenes_per_iteration` episodes, and after the run's last (`episodes`), the core's
-`update` trains the decoder, the student is
-saved to `<run_dir>/student.pt` (save_student, atomic: the run folder's result and what a resumed
-run starts from) and the decoder itself, as bytes, is published on `~/output/decoder_weights`
-(opted_interfaces/DecoderWeights: `decoder_state_bytes`, the update count as `version`, the
-student's architecture and the payload's sha256; no shared file system needed, so a worker group
-may run on another machine). The student node checks and loads it between two steps and echoes
-its sha256 on its `decoder_weights_loaded` topic; `weights_pending` until every group's student
-has echoed the latest one. Mode `eval`: the same pairing and labels, the episode's metrics only;
-no buffer, no update, no weights. Each finished episode's metrics go to `~/output/episode`
-(std_msgs/String, one JSON object) and a row of `<run_dir>/log.csv`.
-
-RoaD executes its recovery: with `opted.method` road the controller tracks `~/output/plan`
-(the recovery plan where the student's plan left the log by more than `opted.road_threshold_m`,
-else the student's plan; in eval mode always the student's), which the graph remaps to the
-controller's plan input. For the other methods `~/output/plan` carries the student's plan and
-nobody needs to listen.
-
-Worker groups. Several rollout worker groups (a simulator, a student and a controller each, in
-their own namespace, possibly in other processes or on other machines) may feed the one trainer:
-`groups` names them, and each group has its own inputs `~/input/<group>/...` and RoaD plan
-`~/output/<group>/plan`, its own pairing and episode bookkeeping (an episode is one group's), and
-its own acknowledgement of the weights. Every group's rollouts go into the one buffer, tagged
-with their group, scene and episode (`RolloutBuffer.tags`); the updates follow every
-`opted.scenes_per_iteration` episodes of any group, and the one `~/output/decoder_weights` goes to
-every group's student (`weights_pending` until all of them have confirmed the latest). The
-default, `['']`, is the single group with the plain `~/input/<topic>` names.
-
-Resuming. With a run folder, the trainer saves after every finished episode, atomically,
-`<run_dir>/checkpoint.pt`: the decoder, the optimiser, the buffer (with its tags), the minibatch
-and torch RNG states, its counters, the episodes' history (log.csv's rows) and the training
-episodes per group (where each group is in its episode schedule). A trainer started on a run
-folder holding one continues from it (the same checkpoint, groups and `opted.*`, else it refuses
-naming the difference), rewrites log.csv from the history it resumed (a row written after the
-last save is dropped, so every episode is logged once) and, once `publish_weights` is called,
-sends the students the decoder it resumed with.
-
-Acknowledgements. The weights and the acknowledgements are latched (QoS reliable, transient
-local, depth 1 at the publisher): a student that joins after an update (a worker group started
-late) gets the current decoder at once, and its echo reaches the trainer even when the trainer's
-subscription matches after it was sent. An echo counts by sha256, once per group and
-publication: one for weights this trainer did not publish (a previous run's, latched by a worker
-that outlived it) is ignored, a repeated one (a restarted student taking the latched weights
-again) counts nothing, and a student that only ever took the latest of two quick updates
-confirms the latest (what `weights_pending` waits for). The echo names weights, not a student
-process: a group restarted after it had confirmed the latest update is taken for confirmed
-before its new student has loaded the latched weights.
-
-Topics, per group (`<g>/` left out for the group ''): inputs `~/input/<g>/sample`
-(StudentSample), `~/input/<g>/scene_state` (SceneState), `~/input/<g>/episode_status`
-(EpisodeStatus), `~/input/<g>/decoder_weights_loaded` (std_msgs/String: the sha256 of the
-weights the group's student loaded; latched); outputs `~/output/<g>/plan` (WaypointPlan); for
-all groups `~/output/decoder_weights` (opted_interfaces/DecoderWeights; latched),
-`~/output/episode` (std_msgs/String). QoS reliable, volatile, depth 10 unless latched.
-Service client: `label_service` (default `/teacher/label_states`, LabelStates, opted only).
 Parameters: TrainerNodeConfig below and `opted.*` (OptedConfig); `mode` may be set while running.
 """
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
 import json
 import math
-import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -108,7 +48,8 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from std_msgs.msg import String
 
-from opted_common.atomic import write_atomic, write_text_atomic
+from opted_common.atomic import write_atomic
+from opted_common.logs import rewrite_log, write_log_row
 from opted_common.paths import repo_root
 from opted_common.ros.lifecycle import run_node
 from opted_common.ros.params import declare_config
@@ -121,6 +62,7 @@ from opted_trainer.opted import (
     DecoderLearner, OptedConfig, RolloutBuffer, buffer_loss, episode_rollout, logged_targets,
     rollouts_loss,
 )
+from opted_trainer.ros.worker_groups import check_groups, group_topic
 
 MODES = ('train', 'eval')
 DEFAULT_CHECKPOINT = repo_root() / 'checkpoints' / 'student-ltf' / 'student.pt'
@@ -129,24 +71,6 @@ LOG_FIELDS = ('episode', 'mode', 'scene_id', 'states', 'unlabelled', 'label_time
               'loss_first', 'loss_last', 'buffer_loss_before', 'buffer_loss_after', 'update_s',
               'buffer_rollouts', 'buffer_states', 'group')
 STATE_FILE = 'checkpoint.pt'
-GROUP_NAME = re.compile(r'[A-Za-z][A-Za-z0-9_]*')
-
-
-def group_topic(group: str, topic: str) -> str:
-    """Worker group `group`'s `topic` below a node's ~/input or ~/output (the group '': `topic`)."""
-    return f'{group}/{topic}' if group else topic
-
-
-def check_groups(groups: Sequence[str]) -> tuple[str, ...]:
-    """The worker groups' namespaces: [''] (one group, the root namespace) or distinct names."""
-    groups = tuple(groups)
-    if groups == ('',):
-        return groups
-    bad = [g for g in groups if not GROUP_NAME.fullmatch(g)]
-    if not groups or bad or len(set(groups)) != len(groups):
-        raise ValueError(f"groups: {list(groups)}; expected [''] or distinct names like "
-                         "'group0' (a letter, then letters, digits, _)")
-    return groups
 
 
 @dataclass(frozen=True)
@@ -606,7 +530,6 @@ class TrainerNode(Node):
         self.history.append(stats)
         self.episodes_finished += 1
         if self.run_dir is not None:
-            from opted_common.logs import write_log_row
             write_log_row(self.run_dir / 'log.csv', stats)
             self._save()
         self.episode_pub.publish(String(data=json.dumps(stats)))
@@ -670,11 +593,7 @@ class TrainerNode(Node):
         for key in self.COUNTERS:
             setattr(self, key, int(state['counters'][key]))
         # log.csv again from the history: a row appended after the last save goes
-        text = io.StringIO()
-        writer = csv.DictWriter(text, fieldnames=list(LOG_FIELDS))
-        writer.writeheader()
-        writer.writerows(self.history)
-        write_text_atomic(self.run_dir / 'log.csv', text.getvalue())
+        rewrite_log(self.run_dir / 'log.csv', self.history, list(LOG_FIELDS))
 
 
 def main(args=None):
