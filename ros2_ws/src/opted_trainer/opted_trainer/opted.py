@@ -329,27 +329,19 @@ def episode_schedule(num_scenes: int, epochs: int, seed: int) -> np.ndarray:
     return np.concatenate([order(num_scenes) for _ in range(epochs)])
 
 
-def update(model, optimiser, buffer: RolloutBuffer, config: OptedConfig,
-           rng: np.random.Generator) -> list[float]:
-    """Decoder steps on minibatches of the buffer; returns the loss of each step."""
+def camera_batch_loss(model, config: OptedConfig):
+    """The camera students' loss of a buffer minibatch: `decoder_loss` on the labels, weighted by
+    alpha_k over the valid waypoints."""
     alpha = torch.as_tensor(horizon_weights(model.config.times, config.consumed_s,
                                             config.consumed_weight), dtype=torch.float32)
-    model.train()
-    losses = []
-    for _ in range(config.updates_per_iteration):
-        b = buffer.sample(config.batch, rng)
+
+    def loss(b: dict) -> torch.Tensor:
         weights = alpha[None] * b['valid'].float()
         # With the backbone trained, the cached latents are stale: the frames are re-encoded.
         latent = model.encode(b['frames'].numpy()) if config.train_backbone else b['latent']
-        loss = decoder_loss(model, config)(latent, b['speed'], b['accel'], b['command'],
+        return decoder_loss(model, config)(latent, b['speed'], b['accel'], b['command'],
                                            b['target'], weights)
-        optimiser.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(trained_parameters(model, config), 1.0)
-        optimiser.step()
-        losses.append(loss.item())
-    model.eval()
-    return losses
+    return loss
 
 
 def buffer_loss(model, buffer: RolloutBuffer, config: OptedConfig) -> float:
@@ -377,17 +369,42 @@ def decoder_loss(model, config: OptedConfig):
     return model.plan_loss if config.decoder_loss == 'plan_l1' else model.loss
 
 
-class DecoderLearner:
-    """The learning half of an OPTED run, one implementation for the in-process loop
-    (`OptedTrainer`, `opted finetune`) and the trainer node: the optimiser, the FIFO buffer, the
-    minibatch RNG, the update count, the update cadence (`due`) and their checkpoint state."""
+class OptedLearner:
+    """The learning half of an OPTED run, one implementation for every loop: the camera students'
+    in process (`OptedTrainer`, `opted finetune`) and through the graph (the trainer node), and
+    the vectorized students' (`opted_action.VectorOptedLoop`). It holds the optimiser (AdamW),
+    the FIFO buffer, the minibatch RNG and the update count, runs the update, says when one is
+    due, and gives their checkpoint state. `loss(batch)` and `parameters` default to the camera
+    students': `camera_batch_loss` on the planning decoder (every parameter with
+    `train_backbone`)."""
 
-    def __init__(self, model, config: OptedConfig):
+    def __init__(self, model, config: OptedConfig, loss=None, parameters=None,
+                 fields: tuple[str, ...] | None = None):
         self.model, self.config = model, config
-        self.optimiser = decoder_optimiser(model, config)
-        self.buffer = RolloutBuffer(config.buffer_rollouts, buffer_fields(config))
+        if parameters is None:
+            self.optimiser = decoder_optimiser(model, config)
+            self.parameters = trained_parameters(model, config)
+        else:
+            self.parameters = list(parameters)
+            self.optimiser = torch.optim.AdamW(self.parameters, lr=config.lr, weight_decay=1e-4)
+        self.loss = loss or camera_batch_loss(model, config)
+        self.buffer = RolloutBuffer(config.buffer_rollouts, fields or buffer_fields(config))
         self.rng = np.random.default_rng(config.seed)
         self.iteration = 0
+
+    def steps(self) -> list[float]:
+        """`updates_per_iteration` minibatch steps on the buffer; the loss of each."""
+        self.model.train()
+        losses = []
+        for _ in range(self.config.updates_per_iteration):
+            loss = self.loss(self.buffer.sample(self.config.batch, self.rng))
+            self.optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.parameters, 1.0)
+            self.optimiser.step()
+            losses.append(loss.item())
+        self.model.eval()
+        return losses
 
     def due(self, episodes: int, last: int | None = None) -> bool:
         """Whether an update follows the `episodes`-th training episode: after every
@@ -397,7 +414,7 @@ class DecoderLearner:
     def update(self) -> dict:
         """`updates_per_iteration` decoder steps on the buffer; the update's figures."""
         t0 = time.perf_counter()
-        losses = update(self.model, self.optimiser, self.buffer, self.config, self.rng)
+        losses = self.steps()
         seconds = time.perf_counter() - t0
         self.iteration += 1
         return {'iteration': self.iteration, 'loss_first': losses[0], 'loss_last': losses[-1],
@@ -423,7 +440,7 @@ class OptedTrainer:
                  config: OptedConfig, sim_config: SimConfig = SimConfig()):
         self.model, self.driver, self.labeller, self.bank = model, driver, labeller, bank
         self.config, self.sim_config = config, sim_config
-        self.learner = DecoderLearner(model, config)
+        self.learner = OptedLearner(model, config)
         self.episodes = 0
         self.schedule = episode_schedule(bank.num_scenes, config.epochs, config.seed)
 

@@ -16,7 +16,7 @@ from opted_sim.bank import SceneBank
 from opted_sim.simulator import SimConfig, Simulator
 from opted_teacher.policy import ACTION_SCALE
 from opted_teacher.ppo import obs_to_torch
-from opted_trainer.opted import OptedConfig, RolloutBuffer
+from opted_trainer.opted import OptedConfig, OptedLearner, RolloutBuffer, episode_schedule
 
 OBS_KEYS = ('ego', 'agents', 'agent_mask', 'roads', 'road_type', 'road_mask')
 FIELDS = tuple('obs.' + k for k in OBS_KEYS) + ('teacher_mean', 'teacher_log_std')
@@ -34,20 +34,27 @@ def _policy(model, obs: dict):
 
 
 class VectorOptedLoop:
-    """What the vectorized students' OPTED loops share: the episode schedule, the FIFO buffer,
-    AdamW over all parameters, and the iteration (collect 32 episodes, then update). A subclass
+    """What the vectorized students' OPTED loops share: the episode schedule
+    (`opted.episode_schedule`), the learner (`opted.OptedLearner` over all parameters: AdamW,
+    the FIFO buffer, the update) and the iteration (collect 32 episodes, then update). A subclass
     gives `collect(rows) -> (rollouts, stats)` and `loss(batch) -> scalar`."""
 
     def __init__(self, student, bank: SceneBank, config: OptedConfig, sim_config: SimConfig,
                  fields: tuple[str, ...]):
         self.student = student
         self.bank, self.config, self.sim_config = bank, config, sim_config
-        self.optimiser = torch.optim.AdamW(student.parameters(), lr=config.lr, weight_decay=1e-4)
-        self.buffer = RolloutBuffer(config.buffer_rollouts, fields)
-        self.rng = np.random.default_rng(config.seed)
-        self.iteration, self.episodes = 0, 0
-        order = np.random.default_rng(config.seed).permutation
-        self.schedule = np.concatenate([order(bank.num_scenes) for _ in range(config.epochs)])
+        self.learner = OptedLearner(student, config, loss=lambda batch: self.loss(batch),
+                                    parameters=student.parameters(), fields=fields)
+        self.episodes = 0
+        self.schedule = episode_schedule(bank.num_scenes, config.epochs, config.seed)
+
+    @property
+    def buffer(self) -> RolloutBuffer:
+        return self.learner.buffer
+
+    @property
+    def iteration(self) -> int:
+        return self.learner.iteration
 
     @property
     def total_iterations(self) -> int:
@@ -65,17 +72,8 @@ class VectorOptedLoop:
                           'label_s': label_s}
 
     def update(self) -> list[float]:
-        self.student.train()
-        losses = []
-        for _ in range(self.config.updates_per_iteration):
-            loss = self.loss(self.buffer.sample(self.config.batch, self.rng))
-            self.optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(self.student.parameters(), 1.0)
-            self.optimiser.step()
-            losses.append(loss.item())
-        self.student.eval()
-        return losses
+        """One update of every parameter on the buffer (no iteration counted); its losses."""
+        return self.learner.steps()
 
     def train_iteration(self) -> dict:
         k = self.config.scenes_per_iteration
@@ -83,13 +81,11 @@ class VectorOptedLoop:
         rollouts, stats = self.collect(rows)
         for r in rollouts:
             self.buffer.add(r)
-        t0 = time.perf_counter()
-        losses = self.update()
-        stats['update_s'] = time.perf_counter() - t0
-        self.iteration += 1
+        done = self.learner.update()
+        stats['update_s'] = done['update_s']
         self.episodes += len(rows)
-        return {'iteration': self.iteration, 'episodes': self.episodes, **stats,
-                'loss_first': losses[0], 'loss_last': losses[-1]}
+        return {'iteration': done['iteration'], 'episodes': self.episodes, **stats,
+                'loss_first': done['loss_first'], 'loss_last': done['loss_last']}
 
 
 class ActionOptedTrainer(VectorOptedLoop):

@@ -1,6 +1,6 @@
 """Trainer node (`/trainer`): OPTED fine-tuning of the student's decoder from the driving graph.
 
-The node pairs, converts and schedules; the learning is `opted_trainer.opted`'s (DecoderLearner,
+The node pairs, converts and schedules; the learning is `opted_trainer.opted`'s (OptedLearner,
 `episode_rollout`, `logged_targets`), what `opted finetune` runs in process. The full behaviour,
 topics and parameters: docs/graph.md ("OPTED through the graph", "... worker groups"). In short:
 
@@ -14,7 +14,7 @@ topics and parameters: docs/graph.md ("OPTED through the graph", "... worker gro
   wait: no pair is lost; a refused state is kept with no valid waypoint, `unlabelled`). `bc` /
   `road`: the logged continuation (`opted.logged_targets`); RoaD's recovery on `~/output/plan`.
 - Episodes: an ended episode whose labels are all in joins the buffer (mode `train`); the
-  learner's cadence (`DecoderLearner.due`) runs an update, the student is saved to
+  learner's cadence (`OptedLearner.due`) runs an update, the student is saved to
   `<run_dir>/student.pt` and the decoder is published as bytes on `~/output/decoder_weights`
   (DecoderWeights, latched); each group's student echoes the sha256 it loaded
   (`decoder_weights_loaded`, latched, counted once per group and publication; `weights_pending`
@@ -59,7 +59,7 @@ from opted_student.models import (
     architecture_json, decoder_state_bytes, load_student, save_student, sha256_hex,
 )
 from opted_trainer.opted import (
-    DecoderLearner, OptedConfig, RolloutBuffer, buffer_loss, episode_rollout, logged_targets,
+    OptedLearner, OptedConfig, RolloutBuffer, buffer_loss, episode_rollout, logged_targets,
     rollouts_loss,
 )
 from opted_trainer.ros.worker_groups import check_groups, group_topic
@@ -181,7 +181,7 @@ class TrainerNode(Node):
             self.run_dir.mkdir(parents=True, exist_ok=True)
         self.model, _ = load_student(self.settings.checkpoint)
         self.times = np.asarray(self.model.config.times, np.float64)
-        self.learner = DecoderLearner(self.model, self.config)   # optimiser, buffer, RNG, updates
+        self.learner = OptedLearner(self.model, self.config)   # optimiser, buffer, RNG, updates
         self.bank = self.sim = None
         if self.config.method in ('bc', 'road'):
             self._load_bank(scenes)
