@@ -374,15 +374,21 @@ def test_evaluate_writes_its_tables_under_a_name_with_a_dot(tmp_path, capsys):
         'gen:target:2:5'
 
 
-def test_evaluate_drops_the_corridor_condition_on_request(tmp_path):
-    """--corridor-m inf (the paper's WOMD figures) is recorded with the metrics it produced."""
-    from opted_trainer.evaluate import main
-    out = tmp_path / 'log'
-    assert main(['--policy', 'log', '--scenes', 'gen:target:2:5', '--out', str(out),
-                 '--corridor-m', 'inf']) == 0
-    payload = read_json(tmp_path / 'log.json')
+def test_evaluate_drops_the_corridor_condition_on_request(tmp_path, monkeypatch):
+    """--corridor-m inf (the paper's WOMD figures) reaches the metrics the scenes are scored with
+    (the default, 4 m, where it is not given) and is recorded with them."""
+    from opted_trainer import evaluate
+    scored_with = []
+    real_evaluate = evaluate.evaluate
+    monkeypatch.setattr(evaluate, 'evaluate', lambda driven, config: scored_with.append(
+        config.corridor_m) or real_evaluate(driven, config))
+    for name, extra in (('inf', ['--corridor-m', 'inf']), ('default', [])):
+        assert evaluate.main(['--policy', 'log', '--scenes', 'gen:target:2:5', '--out',
+                              str(tmp_path / name), *extra]) == 0
+    assert scored_with == [float('inf'), MetricsConfig().corridor_m] and scored_with[1] == 4.0
+    payload = read_json(tmp_path / 'inf.json')
     assert payload['corridor_m'] == float('inf') and payload['events'] == 'alpasim'
-    assert payload['metrics']['corridor_exit_rate'] == 0.0
+    assert read_json(tmp_path / 'default.json')['corridor_m'] == 4.0
 
 
 def test_evaluate_with_pufferdrive_event_rules_records_them(tmp_path, monkeypatch):
