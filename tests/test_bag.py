@@ -361,9 +361,18 @@ def test_bench_graph_prints_its_figures_as_one_json_line(checkpoint, capsys, one
                              '--realtime-s', '1']) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     report = json.loads(lines[-1])
-    assert report['lockstep_hz'] > 0
-    assert set(report['hop_latency_ms']) == {'image_to_plan', 'plan_to_command',
-                                             'command_to_next_step', 'step'}
-    assert report['hop_latency_ms']['step']['n'] == 5
-    assert all(h['mean'] >= 0 for h in report['hop_latency_ms'].values())
-    assert report['realtime_steps'] == 10 and 0 <= report['realtime_missed'] <= 10
+    hops = report['hop_latency_ms']
+    assert set(hops) == {'image_to_plan', 'plan_to_command', 'command_to_next_step', 'step'}
+    # every hop measured on each of the 5 steps followed by another, one sample of times each
+    assert all(h['n'] == 5 for h in hops.values())
+    assert all(0 <= h['p50'] <= h['p95'] <= h['max'] and h['mean'] <= h['max']
+               for h in hops.values())
+    # a step is the time from its state to the next: the rate is its inverse, and it holds the
+    # three hops after the image (the render before them is the rest)
+    assert report['lockstep_hz'] * hops['step']['mean'] == pytest.approx(1000.0, rel=1e-9)
+    assert hops['image_to_plan']['mean'] + hops['plan_to_command']['mean'] + \
+        hops['command_to_next_step']['mean'] <= hops['step']['mean'] * (1 + 1e-9)
+    # 1 s at 10 Hz wall time: 10 commands applied; how many missed their deadline depends on
+    # the machine, at most all of them
+    assert report['realtime_steps'] == 10 and isinstance(report['realtime_missed'], int)
+    assert 0 <= report['realtime_missed'] <= report['realtime_steps']
