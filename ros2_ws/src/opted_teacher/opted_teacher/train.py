@@ -28,6 +28,10 @@ from opted_teacher.lambda_labeller import recorded_sim_config
 from opted_teacher.policy import TeacherConfig, load_teacher, save_teacher
 from opted_teacher.ppo import PPOConfig, PPOTrainer
 
+# PPOConfig fields set from the command line (their flags generated from the dataclass)
+PPO_FLAGS = ('num_envs', 'rollout_steps', 'lr', 'epochs', 'minibatches', 'entropy_coef', 'seed',
+             'random_start_s', 'bptt_steps', 'bc_coef', 'perturb_fraction', 'perturb_lateral_m',
+             'perturb_yaw_rad')
 # SimConfig fields set from the command line (their flags generated from the dataclass)
 SIM_FLAGS = ('goal_beyond_end_m', 'long_scene_s', 'goal_observation', 'view_fov_deg',
              'route_tokens', 'route_spacing_m')
@@ -56,40 +60,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--reward', choices=('dense', 'sparse'), default='dense',
                    help='Eq. (1) or the PufferDrive goal reward')
     p.add_argument('--iterations', type=int, required=True, help='total PPO iterations of the run')
-    p.add_argument('--num-envs', type=int, default=256)
-    p.add_argument('--rollout-steps', type=int, default=32)
     p.add_argument('--max-agents', type=int, default=32, help='partner tokens observed')
     p.add_argument('--max-roads', type=int, default=64, help='road-segment tokens observed')
     p.add_argument('--width', type=int, default=64)
-    p.add_argument('--lr', type=float, default=3e-4)
     p.add_argument('--anneal-lr', action='store_true',
                    help='anneal the learning rate linearly to 0 over --iterations '
                         '(PPOConfig.anneal_iterations)')
-    p.add_argument('--epochs', type=int, default=PPOConfig.epochs, help='PufferDrive uses one')
-    p.add_argument('--minibatches', type=int, default=PPOConfig.minibatches)
-    p.add_argument('--entropy-coef', type=float, default=0.001)
-    p.add_argument('--seed', type=int, default=0)
-    p.add_argument('--random-start-s', type=float, default=0.0,
-                   help='start episodes at a log time drawn from [0, this] s (keeping 3 s of log) '
-                        'instead of the first step; 0: the first step')
-    p.add_argument('--bptt-steps', type=int, default=1,
-                   help='--kind puffer: back-propagate through time over sequences of this many '
-                        'steps (PufferDrive: 32; it must divide --rollout-steps); 1: one step')
     p.add_argument('--init-from', default='', help='teacher.pt to fine-tune from')
     p.add_argument('--bc-init-epochs', type=int, default=0,
                    help='warm start: epochs of behaviour cloning on the logs before PPO '
                         '(a CPU-budget deviation from the paper; 0 = PPO from scratch)')
-    p.add_argument('--bc-coef', type=float, default=0.0,
-                   help='human-regularised PPO: weight of behaviour cloning on the logged actions '
-                        'of --bc-scenes in every minibatch (PPOConfig.bc_coef); 0: plain PPO')
     p.add_argument('--bc-scenes', default='womd:train',
                    help='scene set whose logged states and actions --bc-coef regularises towards')
-    p.add_argument('--perturb-fraction', type=float, default=0.0,
-                   help='fraction of episodes started off the log (PPOConfig.perturb_fraction)')
-    p.add_argument('--perturb-lateral-m', type=float, default=3.0,
-                   help='m, largest sideways move of a perturbed start')
-    p.add_argument('--perturb-yaw-rad', type=float, default=0.25,
-                   help='rad, largest turn of a perturbed start')
+    ppo = p.add_argument_group('PPO (PPOConfig)')
+    add_config_flags(ppo, PPOConfig, PPO_FLAGS)
     sim = p.add_argument_group(
         'simulator (SimConfig)', 'recorded in the checkpoint: Lambda, evaluate and the benches '
         'drive the teacher with them')
@@ -211,11 +195,7 @@ def main(argv=None) -> int:
     sim = Simulator(bank, args.num_envs, sim_config)
     reward = reward_type(**args.reward_overrides)
     trainer = PPOTrainer(sim, reward, PPOConfig(
-        num_envs=args.num_envs, rollout_steps=args.rollout_steps, lr=args.lr, epochs=args.epochs,
-        minibatches=args.minibatches, entropy_coef=args.entropy_coef, seed=args.seed,
-        bptt_steps=args.bptt_steps, random_start_s=args.random_start_s, bc_coef=args.bc_coef,
-        perturb_fraction=args.perturb_fraction, perturb_lateral_m=args.perturb_lateral_m,
-        perturb_yaw_rad=args.perturb_yaw_rad,
+        **config_values(args, PPOConfig, PPO_FLAGS),
         anneal_iterations=args.iterations if args.anneal_lr else 0),
         TeacherConfig(kind=args.kind, width=args.width), device=device)
     if args.bc_coef:
