@@ -73,18 +73,33 @@ def torch_threads(count):
         torch.set_num_threads(threads)
 
 
-def interrupt_graph_while_driving(args, log, signal_number):
-    """Run `opted graph <args>` with its output in `log`, send `signal_number` once its episode
-    has started, and return the exit code (the process is killed if it does not stop in 60 s)."""
+def interrupt_graph_while_driving(args, log, signal_number, after_s=1.0):
+    """Run `opted graph --realtime <args>` with its output in `log`, send `signal_number` once
+    its simulator has published a /clock of at least `after_s` (listened to from here, over
+    ROS), and return the exit code (the process is killed if it does not stop in 60 s). At 10 Hz
+    of wall time the scene's 9 s drive is still going then, however fast the machine."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rosgraph_msgs.msg import Clock
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('interrupter', context=context)
+    clock = []
+    node.create_subscription(Clock, '/clock', lambda m: clock.append(
+        m.clock.sec + 1e-9 * m.clock.nanosec), 10)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
     with open(log, 'wb') as out:
-        proc = subprocess.Popen([sys.executable, '-m', 'opted_trainer.cli', 'graph', *args],
+        proc = subprocess.Popen([sys.executable, '-m', 'opted_trainer.cli', 'graph',
+                                 '--realtime', *args],
                                 env=dict(os.environ), stdout=out, stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 120.0
-        while 'episode started' not in log.read_text() and time.monotonic() < deadline \
+        while not (clock and clock[-1] >= after_s) and time.monotonic() < deadline \
                 and proc.poll() is None:
-            time.sleep(0.05)
-        time.sleep(0.2)                           # into the drive (it takes ~1 s)
+            executor.spin_once(timeout_sec=0.05)
+        node.destroy_node()
+        context.try_shutdown()
         proc.send_signal(signal_number)
         return proc.wait(timeout=60)
     finally:

@@ -289,7 +289,7 @@ def test_sigterm_to_the_graph_leaves_a_readable_bag(checkpoint, tmp_path):
     assert code == 0, log.read_text()
     text = log.read_text()
     assert 'Traceback' not in text, text
-    assert 'bag closed' in text and 'driven over ROS' in text, text
+    assert 'bag closed' in text and 'driven over ROS (interrupted)' in text, text
     read = _strict_read(bag)                          # summary and metadata.yaml were written
     assert read.complete and read.of('/sim/output/scene_state')
     with open(bag / 'killed.mcap', 'rb') as stream:

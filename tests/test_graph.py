@@ -356,6 +356,6 @@ def test_graph_command_runs_and_stops_cleanly_on_ctrl_c(checkpoint, tmp_path):
                                           str(SCENE_INDEX)], log, signal.SIGINT)
     assert code == 0, log.read_text()
     text = log.read_text()
-    # Interrupted, or done before the signal came: either way a report and no traceback.
+    # the signal came while it drove (--realtime: 9 s of wall time): the part driven is reported
     assert 'Traceback' not in text, text
-    assert 'driven over ROS' in text or 'interrupted before the first step' in text, text
+    assert 'driven over ROS (interrupted)' in text, text

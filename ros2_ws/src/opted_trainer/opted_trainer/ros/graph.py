@@ -120,6 +120,9 @@ def main(argv=None) -> int:
     parser.add_argument('--steps', type=int, default=None,
                         help='stop after this many steps (--train: every episode is done there)')
     parser.add_argument('--threads', type=int, default=1, help='torch threads')
+    parser.add_argument('--realtime', action='store_true',
+                        help="drive at 10 Hz of wall time (the simulator's realtime mode: a "
+                             'step whose command is late is counted missed) instead of lockstep')
     parser.add_argument('--bag', type=Path, default=None,
                         help='record an MCAP bag into this folder (it must not exist): /clock, '
                              'odometry, plan, command, episode status, scene state')
@@ -172,10 +175,13 @@ def main(argv=None) -> int:
     if args.worker_group is not None:
         return worker_main(args)
     if args.train is not None:
+        if args.realtime:
+            raise SystemExit('opted graph: --realtime drives one episode; --train runs in lockstep')
         return train_main(args, bag_topics)
     graph, interrupted = run_interruptibly(
         lambda: DrivingGraph(args.checkpoint, args.scenes, args.scene_index, args.teacher,
-                             bag=args.bag, bag_topics=bag_topics),
+                             bag=args.bag, bag_topics=bag_topics, sim_parameters=[
+                                 Parameter('mode', value='realtime')] if args.realtime else []),
         lambda graph: graph.run(args.steps), args.network)
     if graph is None:
         return 0
