@@ -336,7 +336,17 @@ def test_evaluation_mode_scores_and_learns_nothing(ros_context, checkpoint, tmp_
         assert all(torch.equal(v, initial[k]) for k, v in _decoder(model).items())
     assert not (run / 'student.pt').exists()
     assert scores['states'] == STEPS - 1 and np.isfinite(scores['label_loss'])
-    assert 0.0 <= scores['scene_score'] <= 1.0
+    # the graph scores the scene as the in-process closed loop drives and scores it
+    from opted_sim.bank import pack_scenes
+    from opted_sim.closed_loop import drive, evaluate
+    from opted_sim.render.rasterizer import Rasterizer
+    from opted_student.driver import CameraStudentDriver
+    from opted_student.models import load_student
+    reference = evaluate(drive(pack_scenes([scenes[1]]), CameraStudentDriver(
+        load_student(checkpoint)[0], Rasterizer([scenes[1]]))))
+    for key in ('scene_score', 'progress', 'collision_at_fault_rate', 'offroad_rate',
+                'distance_km'):
+        assert scores[key] == pytest.approx(reference[key], abs=1e-9), key
 
 
 def test_graph_train_command_writes_its_run_folder(checkpoint, tmp_path):
