@@ -130,3 +130,40 @@ def test_the_vectorized_study_refuses_a_teacher_that_observes_route_tokens(tmp_p
     assert f"teacher 'routed': {routed}: observes 12 route tokens" in capsys.readouterr().err
     assert experiments.main(['sample-efficiency', '--teacher', str(routed)]) == 2
     assert 'observes 12 route tokens' in capsys.readouterr().err
+
+
+def test_experiment_commands_run_on_a_tiny_configuration_and_write_their_tables(tmp_path):
+    """A smoke run of table1 (base only), sample-efficiency, teacher and controller on one or two
+    generated scenes: each exits 0 and writes its table and JSON where --out says, with a row
+    per method and finite scene scores in [0, 1]."""
+    import json
+    import math
+
+    from opted_trainer import experiments
+    student = 'checkpoints/student-vavam/student.pt'
+    runs = {
+        'table1': ['--students', 'ltf', '--methods', 'base', '--seeds', '1',
+                   '--scenes', 'gen:target:1', '--eval-scenes', 'gen:target:1:500',
+                   '--pretrain-scenes', 'gen:pretrain:1:1000'],
+        'sample-efficiency': ['--scenes', 'gen:target:2', '--eval-scenes', 'gen:target:2:500',
+                              '--opted-iterations', '1', '--opted-eval-every', '1',
+                              '--opted-updates', '2', '--rlft-iterations', '1',
+                              '--rlft-eval-every', '1'],
+        'teacher': ['--scenes', 'gen:target:1:500'],
+        'controller': ['--before', student, '--after', student, '--scenes', 'gen:target:1:500'],
+    }
+    expected_rows = {'table1': 1, 'sample-efficiency': None, 'teacher': 3, 'controller': 4}
+    for name, args in runs.items():
+        out = tmp_path / name
+        assert experiments.main([name, *args, '--out', str(out)]) == 0, name
+        assert out.with_name(name + '.md').is_file(), name
+        payload = json.loads(out.with_name(name + '.json').read_text())
+        if name == 'sample-efficiency':
+            curves = [payload['opted'], payload['rlft']]
+            assert all(len(c) >= 2 for c in curves)            # the start and one evaluation
+            scores = [s for c in curves for _, s in c]
+        else:
+            rows = payload['rows']
+            assert len(rows) == expected_rows[name], (name, list(rows))
+            scores = [(r[0] if isinstance(r, list) else r)['scene_score'] for r in rows.values()]
+        assert all(math.isfinite(s) and 0.0 <= s <= 1.0 for s in scores), (name, scores)

@@ -29,8 +29,17 @@ def commit() -> str:
         return 'unknown'
 
 
+def results_path(out: str, suffix: str) -> Path:
+    """Where an experiment's `--out` goes: `results/<out><suffix>` for a name (or a relative
+    path, inside results/), the path itself for an absolute one (the folder is made)."""
+    path = Path(out) if Path(out).is_absolute() else REPO / 'results' / out
+    path = path.with_name(path.name + suffix)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path
+
+
 def write_table(out: str, title: str, argv, name: str, rows: dict, started: float, notes: str,
-                 columns=None, first: str = 'Method'):
+                columns=None, first: str = 'Method'):
     command = f'scripts/opted experiment {name} ' + ' '.join(argv if argv is not None
                                                                else sys.argv[2:])
     wall = time.perf_counter() - started
@@ -38,9 +47,8 @@ def write_table(out: str, title: str, argv, name: str, rows: dict, started: floa
                                     for k, r in rows.items()}, columns, first)
     text = (f'# {title}\n\nCommand: `{command.strip()}`  \nCommit: {commit()}  \nWall time: '
             f'{wall:.0f} s (2 CPU cores)  \n{notes}\n\n{table}')
-    (REPO / 'results').mkdir(exist_ok=True)
-    write_text_atomic(REPO / 'results' / f'{out}.md', text)
-    json_io.write_json(REPO / 'results' / f'{out}.json',
+    write_text_atomic(results_path(out, '.md'), text)
+    json_io.write_json(results_path(out, '.json'),
                        {'command': command, 'commit': commit(), 'wall_s': wall, 'rows': rows})
     print(text)
 

@@ -13,7 +13,7 @@ from opted_common import json_io
 from opted_common.atomic import write_text_atomic
 from opted_common.run_folder import save_figure
 from opted_sim.bank import pack_scenes
-from opted_trainer.experiments.common import REPO, SHIPPED_TEACHER, commit
+from opted_trainer.experiments.common import REPO, SHIPPED_TEACHER, commit, results_path
 from opted_trainer.experiments.vectorized import (action_opted, rlft_trainer, score_action_policy,
                                                   vector_study_teacher)
 
@@ -93,7 +93,7 @@ def sample_efficiency(argv=None) -> int:
     bar = 0.95 * teacher_score
     reach = {'OPTED': _first_reaching(opted_curve, bar), 'RLFT': _first_reaching(rlft_curve, bar)}
     wall = time.perf_counter() - started
-    _plot_curves(REPO / 'results' / f'{args.out}.png', {'OPTED': opted_curve, 'RLFT': rlft_curve},
+    _plot_curves(results_path(args.out, '.png'), {'OPTED': opted_curve, 'RLFT': rlft_curve},
                  teacher_score, bar)
     command = 'scripts/opted experiment sample-efficiency ' + ' '.join(
         argv if argv is not None else sys.argv[2:])
@@ -110,8 +110,8 @@ def sample_efficiency(argv=None) -> int:
                      f' | {100 * max(c[1] for c in curve):.1f} | {curve[-1][0]} |')
     lines.append(f'\n![curve]({args.out}.png)\n')
     text = '\n'.join(lines) + '\n'
-    write_text_atomic(REPO / 'results' / f'{args.out}.md', text)
-    json_io.write_json(REPO / 'results' / f'{args.out}.json', {
+    write_text_atomic(results_path(args.out, '.md'), text)
+    json_io.write_json(results_path(args.out, '.json'), {
         'command': command, 'commit': commit(), 'wall_s': wall, 'teacher_score': teacher_score,
         'bc_student_score': base_score, 'opted': opted_curve, 'rlft': rlft_curve,
         'episodes_to_95pct': reach})

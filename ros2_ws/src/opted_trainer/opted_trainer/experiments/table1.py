@@ -13,7 +13,7 @@ from opted_common import json_io
 from opted_common.atomic import write_text_atomic
 from opted_sim import metrics
 from opted_sim.bank import pack_scenes
-from opted_trainer.experiments.common import METHODS, REPO, STUDENTS, commit
+from opted_trainer.experiments.common import METHODS, REPO, STUDENTS, commit, results_path
 
 
 def _latency_ms(model, obs, repeats: int = 30) -> float:
@@ -137,9 +137,8 @@ def table1(argv=None) -> int:
               f'episodes per iteration, labels of the {args.label_window} window'
               f'{goal}{teacher}; mean ± std '
               f'over {args.seeds} training seeds (base: one deterministic evaluation).\n\n')
-    (REPO / 'results').mkdir(exist_ok=True)
-    write_text_atomic(REPO / 'results' / f'{args.out}.md', header + table)
-    json_io.write_json(REPO / 'results' / f'{args.out}.json',
+    write_text_atomic(results_path(args.out, '.md'), header + table)
+    json_io.write_json(results_path(args.out, '.json'),
                        {'command': command, 'commit': commit(), 'wall_s': wall, 'rows': raw})
     print(header + table)
     return 0
