@@ -433,16 +433,8 @@ class OptedLearner:
         self.rng.bit_generator.state = state['rng']
 
 
-class OptedTrainer:
-    """Iterations over the training scenes (shuffled per epoch, seeded); resumable."""
-
-    def __init__(self, model, driver: CameraStudentDriver, labeller, bank: SceneBank,
-                 config: OptedConfig, sim_config: SimConfig = SimConfig()):
-        self.model, self.driver, self.labeller, self.bank = model, driver, labeller, bank
-        self.config, self.sim_config = config, sim_config
-        self.learner = OptedLearner(model, config)
-        self.episodes = 0
-        self.schedule = episode_schedule(bank.num_scenes, config.epochs, config.seed)
+class LearnerView:
+    """What a loop shows of its OptedLearner (`self.learner`): the buffer and the update count."""
 
     @property
     def buffer(self) -> RolloutBuffer:
@@ -450,11 +442,36 @@ class OptedTrainer:
 
     @property
     def iteration(self) -> int:
+        """Updates so far (the version of the decoder weights the trainer node publishes)."""
         return self.learner.iteration
+
+    @iteration.setter
+    def iteration(self, value: int):
+        self.learner.iteration = value
+
+
+class EpisodeLoop(LearnerView):
+    """A loop over the training scenes in the run's order (`episode_schedule`), iterations of
+    `scenes_per_iteration` episodes (the in-process loops; the graph's order is the same)."""
+
+    def start_schedule(self, num_scenes: int, config: OptedConfig):
+        self.episodes = 0
+        self.schedule = episode_schedule(num_scenes, config.epochs, config.seed)
 
     @property
     def total_iterations(self) -> int:
         return -(-len(self.schedule) // self.config.scenes_per_iteration)
+
+
+class OptedTrainer(EpisodeLoop):
+    """Iterations over the training scenes (shuffled per epoch, seeded); resumable."""
+
+    def __init__(self, model, driver: CameraStudentDriver, labeller, bank: SceneBank,
+                 config: OptedConfig, sim_config: SimConfig = SimConfig()):
+        self.model, self.driver, self.labeller, self.bank = model, driver, labeller, bank
+        self.config, self.sim_config = config, sim_config
+        self.learner = OptedLearner(model, config)
+        self.start_schedule(bank.num_scenes, config)
 
     def train_iteration(self) -> dict:
         k = self.config.scenes_per_iteration
@@ -480,4 +497,4 @@ class OptedTrainer:
         if {**IMPLIED_CONFIG, **state['config']} != dataclasses.asdict(self.config):
             raise ValueError(f'{path}: the run was started with another OptedConfig')
         self.learner.load_state_dict(state)
-        self.learner.iteration, self.episodes = state['iteration'], state['episodes']
+        self.iteration, self.episodes = state['iteration'], state['episodes']

@@ -16,7 +16,7 @@ from opted_sim.bank import SceneBank
 from opted_sim.simulator import SimConfig, Simulator
 from opted_teacher.policy import ACTION_SCALE
 from opted_teacher.ppo import obs_to_torch
-from opted_trainer.opted import OptedConfig, OptedLearner, RolloutBuffer, episode_schedule
+from opted_trainer.opted import EpisodeLoop, OptedConfig, OptedLearner
 
 OBS_KEYS = ('ego', 'agents', 'agent_mask', 'roads', 'road_type', 'road_mask')
 FIELDS = tuple('obs.' + k for k in OBS_KEYS) + ('teacher_mean', 'teacher_log_std')
@@ -33,7 +33,7 @@ def _policy(model, obs: dict):
     return mean, log_std.expand_as(mean)
 
 
-class VectorOptedLoop:
+class VectorOptedLoop(EpisodeLoop):
     """What the vectorized students' OPTED loops share: the episode schedule
     (`opted.episode_schedule`), the learner (`opted.OptedLearner` over all parameters: AdamW,
     the FIFO buffer, the update) and the iteration (collect 32 episodes, then update). A subclass
@@ -45,20 +45,7 @@ class VectorOptedLoop:
         self.bank, self.config, self.sim_config = bank, config, sim_config
         self.learner = OptedLearner(student, config, loss=lambda batch: self.loss(batch),
                                     parameters=student.parameters(), fields=fields)
-        self.episodes = 0
-        self.schedule = episode_schedule(bank.num_scenes, config.epochs, config.seed)
-
-    @property
-    def buffer(self) -> RolloutBuffer:
-        return self.learner.buffer
-
-    @property
-    def iteration(self) -> int:
-        return self.learner.iteration
-
-    @property
-    def total_iterations(self) -> int:
-        return -(-len(self.schedule) // self.config.scenes_per_iteration)
+        self.start_schedule(bank.num_scenes, config)
 
     def episodes_of(self, parts: list[list[dict]], started: float, label_s: float
                     ) -> tuple[list[dict], dict]:

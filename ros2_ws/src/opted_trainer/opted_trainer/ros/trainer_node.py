@@ -59,7 +59,7 @@ from opted_student.models import (
     architecture_json, decoder_state_bytes, load_student, save_student, sha256_hex,
 )
 from opted_trainer.opted import (
-    OptedLearner, OptedConfig, RolloutBuffer, buffer_loss, episode_rollout, logged_targets,
+    LearnerView, OptedConfig, OptedLearner, buffer_loss, episode_rollout, logged_targets,
     rollouts_loss,
 )
 from opted_trainer.ros.worker_groups import check_groups, group_topic
@@ -151,7 +151,7 @@ def plan_xy(plan: WaypointPlan) -> np.ndarray:
     return np.array([[w.x, w.y] for w in plan.waypoints], np.float64).reshape(-1, 2)
 
 
-class TrainerNode(Node):
+class TrainerNode(Node, LearnerView):
     # what a checkpoint.pt keeps besides the tensors, the history and the episodes per group
     COUNTERS = ('started_episodes', 'episodes_finished', 'episodes_trained', 'iteration',
                 'label_calls', 'label_timeouts')
@@ -236,19 +236,6 @@ class TrainerNode(Node):
             + (f', run folder {self.run_dir}' if self.run_dir else '')
             + (f', resumed after {self.episodes_finished} episodes ({self.iteration} updates)'
                if self.resumed else ''))
-
-    @property
-    def buffer(self) -> RolloutBuffer:
-        return self.learner.buffer
-
-    @property
-    def iteration(self) -> int:
-        """Updates so far (the decoder weights' version)."""
-        return self.learner.iteration
-
-    @iteration.setter
-    def iteration(self, value: int):
-        self.learner.iteration = value
 
     def _load_bank(self, scenes):
         from opted_sim.bank import pack_scenes
