@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from opted_common.config_flags import add_config_flags, config_values
+from opted_common.config_flags import add_config_flags, config_values, flag_name, given_values
 from opted_common.logs import truncate_log, write_log_row
 from opted_common.run_folder import pin_settings, save_figure
 from opted_common.runtime import keep_freed_memory, resolve_device
@@ -97,16 +97,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def reward_overrides(args, reward_type) -> dict | str:
     """The --reward-* weights given, for `reward_type`; or why one does not apply to it."""
-    given = {}
-    for name in REWARD_FIELDS:
-        value = getattr(args, 'reward_' + name)
-        if value is None:
-            continue
-        if name not in reward_type.__dataclass_fields__:
-            return (f"--reward-{name.replace('_', '-')}: {reward_type.__name__} (--reward "
-                    f'{args.reward}) has no such weight')
-        given[name] = value
-    return given
+    foreign = [name for name in REWARD_FIELDS if name not in reward_type.__dataclass_fields__
+               and getattr(args, 'reward_' + name) is not None]
+    if foreign:
+        return (f'{flag_name("reward_", foreign[0])}: {reward_type.__name__} (--reward '
+                f'{args.reward}) has no such weight')
+    return given_values(args, reward_type, prefix='reward_')
 
 
 def plot_curve(log_path: Path, png: Path):

@@ -307,13 +307,6 @@ def window_ends(m, corridor_m: float) -> np.ndarray:
     return (m.collision != 0) | m.offroad | (m.route_distance >= corridor_m)
 
 
-def decoder_optimiser(model, config: OptedConfig) -> torch.optim.Optimizer:
-    """AdamW over the decoder only (the backbone is frozen: its latents are cached), or over
-    every parameter with `train_backbone`."""
-    model.freeze_backbone(not config.train_backbone)
-    return torch.optim.AdamW(trained_parameters(model, config), lr=config.lr, weight_decay=1e-4)
-
-
 def trained_parameters(model, config: OptedConfig) -> list:
     return list(model.parameters()) if config.train_backbone else model.decoder_parameters
 
@@ -382,11 +375,12 @@ class OptedLearner:
                  fields: tuple[str, ...] | None = None):
         self.model, self.config = model, config
         if parameters is None:
-            self.optimiser = decoder_optimiser(model, config)
-            self.parameters = trained_parameters(model, config)
-        else:
-            self.parameters = list(parameters)
-            self.optimiser = torch.optim.AdamW(self.parameters, lr=config.lr, weight_decay=1e-4)
+            # the decoder only (the backbone is frozen: its latents are cached), or every
+            # parameter with `train_backbone`
+            model.freeze_backbone(not config.train_backbone)
+            parameters = trained_parameters(model, config)
+        self.parameters = list(parameters)
+        self.optimiser = torch.optim.AdamW(self.parameters, lr=config.lr, weight_decay=1e-4)
         self.loss = loss or camera_batch_loss(model, config)
         self.buffer = RolloutBuffer(config.buffer_rollouts, fields or buffer_fields(config))
         self.rng = np.random.default_rng(config.seed)
